@@ -8,6 +8,10 @@ The only change to PPO is the critic loss (Algorithm 1, line 8):
 where MSE_f (eq. 6) is the mean squared residual of the HJB equation (eq. 3),
     V(x_t) ln(gamma) + R_t + grad_x V(x_t) . (x_{t+1} - x_t) / dt,
 with grad_x V taken exactly by autograd. `--lambda-hjb 0` is plain PPO from the same code path.
+Every line that exists only because this is HJBPPO ends in "# HJBPPO": `grep -n "# HJBPPO" hjbppo.py`.
+
+Read in this order: the math (compute_gae, hjb_residual, clipped_surrogate_loss, ppo_hjb_loss), then
+`train` (Algorithm 1) and its three steps. The "run plumbing" section after it is bookkeeping.
 """
 import argparse
 import csv
@@ -28,13 +32,15 @@ import torch
 from torch import nn
 
 # Paper, Table 2: lambda_HJB per MuJoCo v4 task.
-PAPER_LAMBDA_HJB = {"Ant-v4": 0.1, "HalfCheetah-v4": 0.1, "Humanoid-v4": 1e-4, "HumanoidStandup-v4": 1.0,
-                    "InvertedPendulum-v4": 1e-4, "InvertedDoublePendulum-v4": 1e-3, "Reacher-v4": 1.0,
-                    "Swimmer-v4": 1e-4, "Hopper-v4": 0.1, "Walker2d-v4": 0.1}
+PAPER_LAMBDA_HJB = {"Ant-v4": 0.1, "HalfCheetah-v4": 0.1, "Humanoid-v4": 1e-4, "HumanoidStandup-v4": 1.0,  # HJBPPO
+                    "InvertedPendulum-v4": 1e-4, "InvertedDoublePendulum-v4": 1e-3, "Reacher-v4": 1.0,  # HJBPPO
+                    "Swimmer-v4": 1e-4, "Hopper-v4": 0.1, "Walker2d-v4": 0.1}  # HJBPPO
+HJB_FORMS = ("paper", "consistent")  # HJBPPO
 FORMAT = "hjbppo-1"  # tag inside every checkpoint/model file, so a foreign file is recognised
 TIMING_COLUMNS = ("sps", "rollout_s", "update_s")
-PROGRESS_COLUMNS = ("update", "global_step", *TIMING_COLUMNS, "episodic_return", "mse_u", "mse_f",
-                    "policy_loss", "entropy", "approx_kl", "clipfrac", "explained_variance", "learning_rate")
+LOSS_COLUMNS = ("mse_u", "mse_f", "mse_f_paper", "mse_f_consistent", "policy_loss")
+PROGRESS_COLUMNS = ("update", "global_step", *TIMING_COLUMNS, "episodic_return", *LOSS_COLUMNS,
+                    "entropy", "approx_kl", "clipfrac", "explained_variance", "learning_rate")
 
 
 def fail(message, code=2):
@@ -61,10 +67,11 @@ def parse_args(argv=None):
     a("--gamma", type=float, default=0.99, help="Table 1: discount")
     a("--gae-lambda", type=float, default=0.95, help="Table 1: GAE parameter")
     # HJB term (the paper's contribution)
-    a("--lambda-hjb", type=float, default=None, help="Table 2 weight of MSE_f; None: the paper's value for --env-id")
-    a("--hjb-form", choices=("paper", "consistent"), default="paper",
-      help="paper: eq. (6) as printed, drift (x'-x)/dt; consistent: drift (x'-x), see README")
-    a("--dt", type=float, default=None, help="env time step of eq. (6); None: env.unwrapped.dt")
+    a("--lambda-hjb", type=float, default=None,  # HJBPPO
+      help="Table 2 weight of MSE_f; None: the paper's value for --env-id")  # HJBPPO
+    a("--hjb-form", choices=HJB_FORMS, default="paper",  # HJBPPO
+      help="paper: eq. (6) as printed; consistent: gamma and R read per step, see README")  # HJBPPO
+    a("--dt", type=float, default=None, help="env time step of eq. (6); None: env.unwrapped.dt")  # HJBPPO
     # PPO-Clipped as in Stable-Baselines3, which the paper modified
     a("--clip-coef", type=float, default=0.2, help="SB3 default: clip range epsilon")
     a("--clip-vloss", action="store_true", help="clip the value loss as CleanRL does (SB3 default: off)")
@@ -79,7 +86,9 @@ def parse_args(argv=None):
     a("--torch-threads", type=int, default=1, help="small MLPs run fastest on one thread")
     a("--device", default="cpu", help="torch device of the networks (the envs run on the CPU)")
     a("--run-dir", default="runs", help="parent folder of the run directories")
-    a("--exp-name", default="hjbppo", help="run directory: <env>__<exp-name>__<seed>__<unix time>")
+    a("--exp-name", default="hjbppo", help="part of the default --run-name")
+    a("--run-name", default=None, help="run directory inside --run-dir (must not exist); "
+      "None: <env>__<exp-name>__<seed>__<unix time>")
     a("--save-model", action=argparse.BooleanOptionalAction, default=True, help="write model.pt at the end")
     a("--eval-episodes", type=int, default=10, help="deterministic episodes u(x) = mu(x) at the end / with --eval")
     a("--checkpoint-every", type=int, default=50,
@@ -108,18 +117,18 @@ def merge_resume_args(path, given):
             fail(f"--{k.replace('_', '-')} {v} contradicts the resumed run's {saved.get(k)}; drop the flag")
     saved.update(resume=resolve_path(path, "checkpoint.pt"), total_timesteps=given.get(
         "total_timesteps", saved["total_timesteps"]))
-    return argparse.Namespace(**saved)
+    return argparse.Namespace(**{"run_name": None, **saved})
 
 
 def check_args(args):
-    if args.lambda_hjb is None:
-        if args.env_id not in PAPER_LAMBDA_HJB:
-            fail(f"the paper has no lambda_HJB for {args.env_id}; pass --lambda-hjb (0 for plain PPO)")
-        args.lambda_hjb = PAPER_LAMBDA_HJB[args.env_id]
+    if args.lambda_hjb is None:  # HJBPPO
+        if args.env_id not in PAPER_LAMBDA_HJB:  # HJBPPO
+            fail(f"the paper has no lambda_HJB for {args.env_id}; pass --lambda-hjb (0 for plain PPO)")  # HJBPPO
+        args.lambda_hjb = PAPER_LAMBDA_HJB[args.env_id]  # HJBPPO
     if args.critic_learning_rate is None:
         args.critic_learning_rate = args.learning_rate
-    if not args.lambda_hjb >= 0:
-        fail(f"--lambda-hjb must be >= 0, got {args.lambda_hjb}")
+    if not args.lambda_hjb >= 0:  # HJBPPO
+        fail(f"--lambda-hjb must be >= 0, got {args.lambda_hjb}")  # HJBPPO
     if not 0 < args.gamma <= 1:
         fail(f"--gamma must lie in (0, 1], got {args.gamma}")
     if not 0 <= args.gae_lambda <= 1:
@@ -128,8 +137,8 @@ def check_args(args):
                  "learning_rate", "critic_learning_rate", "eval_episodes"):
         if not getattr(args, name) > 0:
             fail(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.dt is not None and not args.dt > 0:
-        fail(f"--dt must be positive, got {args.dt}")
+    if args.dt is not None and not args.dt > 0:  # HJBPPO
+        fail(f"--dt must be positive, got {args.dt}")  # HJBPPO
     if args.checkpoint_every < 0 or args.clip_coef < 0 or args.max_grad_norm <= 0:
         fail("--checkpoint-every and --clip-coef must be >= 0, --max-grad-norm > 0")
     batch = args.num_steps * args.num_envs
@@ -137,6 +146,8 @@ def check_args(args):
         fail(f"--minibatch-size {args.minibatch_size} exceeds the rollout of {batch} steps; lower it")
     if args.total_timesteps < batch:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({batch}); raise it")
+    if args.run_name is not None and os.path.exists(os.path.join(args.run_dir, args.run_name)):
+        fail(f"{os.path.join(args.run_dir, args.run_name)} exists; pick another --run-name or --resume it")
     return args
 
 
@@ -157,14 +168,14 @@ def make_envs(args):
     """SAME_STEP autoreset: step() returns the reset obs, and the true final obs x_{t+1} is in info."""
     envs = gym.vector.SyncVectorEnv([lambda: make_env(args.env_id)] * args.num_envs,
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    dt = args.dt if args.dt is not None else getattr(envs.envs[0].unwrapped, "dt", None)
-    if dt is None:
-        fail(f"{args.env_id} has no env.unwrapped.dt; pass its time step with --dt")
-    return envs, float(dt)
+    dt = args.dt if args.dt is not None else getattr(envs.envs[0].unwrapped, "dt", None)  # HJBPPO
+    if dt is None:  # HJBPPO
+        fail(f"{args.env_id} has no env.unwrapped.dt; pass its time step with --dt")  # HJBPPO
+    return gym.wrappers.vector.RecordEpisodeStatistics(envs), float(dt)
 
 
 def step_envs(envs, actions):
-    """Step, and return (obs to act on next, the real x_{t+1}, rewards, terminated, truncated).
+    """Step, and return (obs to act on next, the real x_{t+1}, rewards, terminated, truncated, info).
 
     Where an episode ended, the returned obs is already the next episode's reset obs; the transition's
     x_{t+1} is the true final obs in info["final_obs"]. Feeding the reset obs to GAE or to eq. (6) would
@@ -177,7 +188,7 @@ def step_envs(envs, actions):
         next_obs = obs.copy()
         for i in np.flatnonzero(done):
             next_obs[i] = info["final_obs"][i]
-    return obs, next_obs, rewards, terminated, truncated
+    return obs, next_obs, rewards, terminated, truncated, info
 
 
 # ----------------------------------------------------------------------------- networks
@@ -220,7 +231,8 @@ class Agent(nn.Module):
 
 
 def make_optimizer(agent, args):
-    """One Adam, two groups: alpha_1 (actor) and alpha_2 (critic) of Algorithm 1.
+    """Speed trick; the plain equivalent is `torch.optim.Adam([{actor params, lr: alpha_1}, {critic params,
+    lr: alpha_2}], eps=1e-5)`, the two learning rates of Algorithm 1 (lines 7, 9).
 
     Each group's parameters and gradients become views into one flat buffer, so the fused Adam step and the
     gradient clipping handle 2 tensors instead of 13 (about 10% of an update's time on a CPU). The math is
@@ -241,8 +253,8 @@ def make_optimizer(agent, args):
 
 
 def numpy_policy_mean(agent):
-    """mu(x) of the current actor as a numpy function, for the rollout. Same math as Agent.mean, but a
-    1-row torch forward costs ~35 us of dispatch and this ~6 us: it halves hjbppo's per-step overhead."""
+    """Speed trick; the plain equivalent is `agent.mean(torch.as_tensor(x)).numpy()`, mu(x) of the actor.
+    A 1-row torch forward costs ~35 us of dispatch and this numpy copy ~6 us: it halves the per-step overhead."""
     layers = [(m.weight.detach().cpu().numpy().T.copy(), m.bias.detach().cpu().numpy().copy())
               for m in agent.actor_mean if isinstance(m, nn.Linear)]
     shift = agent.obs_mean.cpu().numpy().copy() if agent.norm_obs else 0.0
@@ -299,22 +311,23 @@ def compute_gae(rewards, values, next_values, terminations, truncations, gamma, 
     return advantages, advantages + values  # returns: the lambda-return target of MSE_u
 
 
-def hjb_residual(critic, obs, next_obs, rewards, gamma, dt, form="paper", create_graph=True):
-    """Eq. (6) inside the square: V(x) ln(gamma) + R + grad_x V(x) . f, f = (x' - x) / dt.
+def hjb_residual(critic, obs, next_obs, rewards, gamma, dt, create_graph=True):  # HJBPPO
+    """Eq. (6) inside the square, in both forms, from one critic pass and one exact grad_x V:
 
-    grad_x V is exact (autograd). create_graph=True keeps it differentiable in the critic's parameters,
-    so minimising MSE_f trains the critic through a double backward. form="consistent" uses f = x' - x,
-    the first-order expansion of V(x) = R + gamma V(x') (README: "The two residual forms").
+        paper:       V(x) ln(gamma)      + R      + grad_x V(x) . (x' - x) / dt     (eq. 6 as printed)
+        consistent:  V(x) ln(gamma) / dt + R / dt + grad_x V(x) . (x' - x) / dt     (README)
+
+    Both are a continuous-time HJB, -rho V + r + grad_x V . f = 0 with f = (x' - x)/dt; paper reads the
+    discount rate rho = -ln(gamma) and the reward rate r = R per second, consistent per step (rho = -ln(gamma)/dt,
+    r = R/dt), so its zero is the TD target's to first order. Returns {"paper", "consistent", "value": V(x)}.
+    create_graph=True keeps grad_x V differentiable in the critic's parameters (a double backward).
     """
-    x = obs.detach().requires_grad_(True)
-    return hjb_residual_at(critic(x).reshape(-1), x, next_obs, rewards, gamma, dt, form, create_graph)
-
-
-def hjb_residual_at(v, x, next_obs, rewards, gamma, dt, form="paper", create_graph=True):
-    """hjb_residual for values v = V(x) already computed from a leaf x that requires grad (MSE_u reuses v)."""
-    (grad_v,) = torch.autograd.grad(v.sum(), x, create_graph=create_graph, retain_graph=True)  # v is reused
-    drift = next_obs - x.detach() if form == "consistent" else (next_obs - x.detach()) / dt
-    return v * math.log(gamma) + rewards + (grad_v * drift).sum(-1)
+    x = obs.detach().requires_grad_(True)  # HJBPPO
+    value = critic(x).reshape(-1)
+    (grad_v,) = torch.autograd.grad(value.sum(), x, create_graph=create_graph, retain_graph=True)  # HJBPPO
+    transport = (grad_v * ((next_obs - x.detach()) / dt)).sum(-1)  # HJBPPO: grad_x V . f
+    source = value * math.log(gamma) + rewards  # HJBPPO
+    return {"paper": source + transport, "consistent": source / dt + transport, "value": value}  # HJBPPO
 
 
 def clipped_surrogate_loss(new_logprob, old_logprob, advantages, clip_coef):
@@ -325,33 +338,290 @@ def clipped_surrogate_loss(new_logprob, old_logprob, advantages, clip_coef):
 
 
 def ppo_hjb_loss(agent, mb, args, dt):
-    """Algorithm 1, lines 5-9 on one minibatch: L_clip + vf_coef * MSE_u + lambda_HJB * MSE_f - ent_coef * H."""
+    """Algorithm 1, lines 5-9 on one minibatch: L_clip + vf_coef * MSE_u + lambda_HJB * MSE_f - ent_coef * H.
+    Returns the loss, its parts (LOSS_COLUMNS, detached) and the new log-probabilities."""
     adv = mb["advantages"]
     if args.norm_adv:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     new_logprob = gaussian_logprob(mb["actions"], agent.mean(mb["obs"]), agent.actor_logstd)
     pg_loss = clipped_surrogate_loss(new_logprob, mb["logprobs"], adv, args.clip_coef)  # line 6
-    x = mb["obs"].detach().requires_grad_(True)  # a leaf, so one critic pass serves MSE_u and MSE_f
-    new_value = agent.value(x)
+    # eq. (6): the residual; one critic pass gives V(x) to MSE_u too. With lambda_hjb = 0 it is only logged.
+    hjb = hjb_residual(agent.value, mb["obs"], mb["next_obs"], mb["rewards"], args.gamma, dt,  # HJBPPO
+                       create_graph=args.lambda_hjb > 0)  # HJBPPO
+    new_value = hjb["value"]
     mse_u = (new_value - mb["returns"]).pow(2)  # eq. (8): MSE_u, with the lambda-return target (README)
     if args.clip_vloss:
         v_clipped = mb["values"] + (new_value - mb["values"]).clamp(-args.clip_coef, args.clip_coef)
         mse_u = torch.max(mse_u, (v_clipped - mb["returns"]).pow(2))
     mse_u = mse_u.mean()
-    # eq. (6): MSE_f. With lambda_hjb = 0 it is only logged, so the double-backward graph is not built.
-    residual = hjb_residual_at(new_value, x, mb["next_obs"], mb["rewards"], args.gamma, dt, args.hjb_form,
-                               create_graph=args.lambda_hjb > 0)
-    mse_f = residual.pow(2).mean()
+    mse_f = hjb[args.hjb_form].pow(2).mean()  # HJBPPO: eq. (6), MSE_f of the trained form
     # Algorithm 1, line 8: J(phi) = 0.5 MSE_u + lambda_HJB MSE_f (vf_coef = 0.5), added to L_clip as in SB3
     loss = pg_loss + args.vf_coef * mse_u
-    if args.lambda_hjb > 0:
-        loss = loss + args.lambda_hjb * mse_f
+    if args.lambda_hjb > 0:  # HJBPPO
+        loss = loss + args.lambda_hjb * mse_f  # HJBPPO
     if args.ent_coef:  # a zero weight would still cost its backward
         loss = loss - args.ent_coef * gaussian_entropy(agent.actor_logstd)
-    return loss, mse_u, mse_f.detach(), pg_loss, new_logprob
+    parts = {"mse_u": mse_u, "mse_f": mse_f, **{f"mse_f_{form}": hjb[form].detach().pow(2).mean()  # HJBPPO
+                                                 for form in HJB_FORMS}, "policy_loss": pg_loss}
+    return loss, {k: v.detach() for k, v in parts.items()}, new_logprob
 
 
-# ----------------------------------------------------------------------------- files
+# ----------------------------------------------------------------------------- Algorithm 1
+def train(args):
+    """Algorithm 1: alternate a rollout (line 3), advantages (line 4) and an update (lines 5-9)."""
+    torch.set_num_threads(args.torch_threads)
+    envs, dt = make_envs(args)  # validates env id, spaces and dt before anything is written
+    T, N, act_dim = args.num_steps, args.num_envs, envs.single_action_space.shape[0]
+    random.seed(args.seed)  # a resumed run restores the RNG states in open_run
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    agent = Agent(envs.single_observation_space.shape[0], act_dim, args.norm_obs).to(args.device)
+    optimizer = make_optimizer(agent, args)
+    run = open_run(args, envs, agent, optimizer, dt)
+    obs, _ = envs.reset(seed=args.seed + run["global_step"])  # a resumed run starts fresh episodes
+    while run["update"] < run["num_updates"] and not run["stop"]:
+        set_learning_rate(optimizer, args, run)
+        t0 = time.time()
+        # line 3: run pi_theta for T steps, a_t = mu(x_t) + sigma * eps_t
+        eps = torch.randn((T, N, act_dim), device=args.device)
+        rollout, obs, episodes = collect_rollout(envs, agent, obs, eps, run["stop"])
+        if run["stop"]:
+            break
+        rewards = normalize_rewards(rollout, run, args.gamma) if args.norm_reward else None
+        # line 4: advantages A_t (GAE) and the lambda-return targets of MSE_u, as one flat batch
+        batch = compute_advantages(agent, rollout, args, rewards)
+        rollout_s, t0 = time.time() - t0, time.time()
+        # lines 5-9: epochs of minibatch steps on L_clip + 0.5 MSE_u + lambda_HJB MSE_f
+        perms = [torch.randperm(T * N, device=args.device) for _ in range(args.update_epochs)]
+        losses, new_logprobs = update_networks(agent, optimizer, batch, perms, args, dt)
+        log_update(run, args, agent, optimizer, batch, episodes, losses, new_logprobs, rollout_s, time.time() - t0)
+    return close_run(run, args, agent)
+
+
+def collect_rollout(envs, agent, obs, eps, stop=None):
+    """Algorithm 1, line 3: T steps of a_t ~ N(mu(x_t), sigma^2), drawn as mu(x_t) + sigma * eps_t (eps: [T, N, A]).
+
+    Returns the rollout (numpy [T, N, ...]: obs, next_obs = the real x_{t+1}, unclipped actions, rewards,
+    terminations, truncations), the obs to act on next, and (steps into the rollout, return, length) of every
+    finished episode. Stops early, with rollout None, once `stop` is truthy (a signal arrived).
+    """
+    T, N, act_dim = eps.shape
+    noise = (agent.actor_logstd.exp() * eps).detach().cpu().numpy()
+    policy_mean = numpy_policy_mean(agent)
+    low, high = envs.single_action_space.low, envs.single_action_space.high
+    ro = {"obs": np.zeros((T, N, obs.shape[-1]), np.float32), "next_obs": np.zeros((T, N, obs.shape[-1]), np.float32),
+          "actions": np.zeros((T, N, act_dim), np.float32), "rewards": np.zeros((T, N), np.float32),
+          "terminations": np.zeros((T, N), bool), "truncations": np.zeros((T, N), bool)}
+    episodes = []
+    for t in range(T):
+        ro["obs"][t] = obs
+        ro["actions"][t] = policy_mean(ro["obs"][t]) + noise[t]  # stored unclipped; env gets it clipped
+        obs, ro["next_obs"][t], ro["rewards"][t], ro["terminations"][t], ro["truncations"][t], info = step_envs(
+            envs, np.clip(ro["actions"][t], low, high))
+        for i in np.flatnonzero(info.get("_episode", ())):
+            episodes.append(((t + 1) * N, float(info["episode"]["r"][i]), int(info["episode"]["l"][i])))
+        if stop:
+            return None, obs, episodes
+    return ro, obs, episodes
+
+
+def compute_advantages(agent, ro, args, rewards=None):
+    """Algorithm 1, line 4: V(x_t), V(x_{t+1}) and the old log-probabilities in one batched pass, then GAE.
+    Returns the flat batch [T * N, ...] that the update samples minibatches from. rewards: scaled ones, if any."""
+    T, N = ro["rewards"].shape
+    flat = {k: torch.from_numpy(ro[k]).to(args.device).reshape(T * N, -1) for k in ("obs", "next_obs", "actions")}
+    rewards = torch.from_numpy(ro["rewards"]) if rewards is None else rewards
+    with torch.no_grad():
+        values = agent.value(flat["obs"]).cpu().reshape(T, N)
+        next_values = agent.value(flat["next_obs"]).cpu().reshape(T, N)
+        logprobs = gaussian_logprob(flat["actions"], agent.mean(flat["obs"]), agent.actor_logstd)
+    advantages, returns = compute_gae(rewards, values, next_values, torch.from_numpy(ro["terminations"]),
+                                      torch.from_numpy(ro["truncations"]), args.gamma, args.gae_lambda)
+    return {**flat, "logprobs": logprobs, **{k: v.to(args.device).reshape(-1) for k, v in (
+        ("advantages", advantages), ("returns", returns), ("values", values), ("rewards", rewards))}}
+
+
+def update_networks(agent, optimizer, batch, perms, args, dt):
+    """Algorithm 1, lines 5-9: for each epoch's permutation, minibatch steps of one Adam on ppo_hjb_loss, as in SB3.
+    Returns the mean of each loss part over all minibatches and each sample's log-probability at its step."""
+    batch_size, mbs = len(batch["obs"]), args.minibatch_size
+    flat_params = [p for group in optimizer.param_groups for p in group["params"]]
+    losses, new_logprobs = [], torch.zeros((len(perms), batch_size), device=args.device)
+    for epoch, perm in enumerate(perms):
+        shuffled = {k: v[perm] for k, v in batch.items()}  # one gather per epoch; minibatches are views
+        for start in range(0, batch_size, mbs):
+            loss, parts, new_logprob = ppo_hjb_loss(agent, {k: v[start:start + mbs] for k, v in shuffled.items()},
+                                                    args, dt)
+            optimizer.zero_grad(set_to_none=False)
+            loss.backward()
+            nn.utils.clip_grad_norm_(flat_params, args.max_grad_norm, foreach=True)
+            optimizer.step()
+            losses.append(parts)
+            new_logprobs[epoch, perm[start:start + mbs]] = new_logprob.detach()
+    if args.norm_obs:  # frozen during the update above; refreshed for the next rollout
+        agent.obs_mean, agent.obs_var, agent.obs_count = update_running_moments(
+            agent.obs_mean, agent.obs_var, agent.obs_count, batch["obs"])
+    means = {}
+    for keys in (("mse_u", "mse_f", "policy_loss"), ("mse_f_paper", "mse_f_consistent")):  # the first stack as in
+        stacked = torch.stack([torch.stack([m[k] for k in keys]) for m in losses])  # earlier logs, bit for bit
+        means.update(zip(keys, stacked.mean(0).tolist()))
+    return means, new_logprobs
+
+
+def normalize_rewards(ro, run, gamma):
+    """--norm-reward, as SB3's VecNormalize: divide by the std of the running discounted return."""
+    returns = np.zeros_like(ro["rewards"])
+    for t in range(len(returns)):
+        run["discounted"] = run["discounted"] * gamma + ro["rewards"][t]
+        returns[t] = run["discounted"]
+        run["discounted"][ro["terminations"][t] | ro["truncations"][t]] = 0.0
+    run["ret_moments"] = update_running_moments(*run["ret_moments"], torch.from_numpy(returns).reshape(-1))
+    return torch.from_numpy(ro["rewards"]) * torch.rsqrt(run["ret_moments"][1] + 1e-8)
+
+
+def set_learning_rate(optimizer, args, run):
+    frac = 1.0 - run["update"] / run["num_updates"] if args.anneal_lr else 1.0
+    for group, lr in zip(optimizer.param_groups, (args.learning_rate, args.critic_learning_rate)):
+        group["lr"] = frac * lr
+
+
+# ----------------------------------------------------------------------------- run plumbing (no math below)
+def open_run(args, envs, agent, optimizer, dt):
+    """The run's directory, logs, counters and signal handlers; a resume restores them from its checkpoint."""
+    run = {"update": 0, "global_step": 0, "num_updates": args.total_timesteps // (args.num_steps * args.num_envs),
+           "recent_returns": deque(maxlen=50), "discounted": np.zeros(args.num_envs),  # --norm-reward's state
+           "ret_moments": (torch.zeros(()), torch.ones(()), torch.zeros((), dtype=torch.float64))}
+    if args.resume:
+        ckpt = load_file(args.resume, need="checkpoint")
+        agent.load_state_dict(ckpt["agent"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        run.update(ret_moments=ckpt["ret_moments"], update=ckpt["update"], global_step=ckpt["global_step"])
+        run["recent_returns"].extend(ckpt["recent_returns"])
+        set_rng_states(ckpt["rng"])
+        run["dir"] = os.path.dirname(args.resume)
+        drop_rows_after(os.path.join(run["dir"], "progress.csv"), "update", run["update"])
+        drop_rows_after(os.path.join(run["dir"], "episodes.csv"), "global_step", run["global_step"])
+        print(f"resuming {run['dir']} at update {run['update']}, step {run['global_step']}")
+    else:
+        run["dir"] = new_run_dir(args)
+    with open(os.path.join(run["dir"], "config.json"), "w") as f:  # a resume may have extended --total-timesteps
+        json.dump({"args": vars(args), "dt": dt, "lambda_hjb": args.lambda_hjb, "versions": versions()}, f, indent=2)
+    from torch.utils.tensorboard import SummaryWriter  # imported late: slow, and only training needs it
+
+    run["writer"] = SummaryWriter(run["dir"])
+    for name, header in (("progress", PROGRESS_COLUMNS), ("episodes", ("global_step", "episodic_return",
+                                                                        "episodic_length"))):
+        run[name + "_file"] = open(os.path.join(run["dir"], name + ".csv"), "a", newline="")
+        run[name] = csv.writer(run[name + "_file"])
+        if run[name + "_file"].tell() == 0:  # a new run (a resumed one appends)
+            run[name].writerow(header)
+    run["envs"], run["agent"], run["optimizer"] = envs, agent, optimizer
+    run["stop"], run["previous_handlers"] = install_stop_handlers()
+    run["start_time"], run["start_step"] = time.time(), run["global_step"]
+    run["boundary"] = boundary_state(run)  # an interrupt mid-rollout checkpoints this, dropping the partial rollout
+    return run
+
+
+def boundary_state(run):
+    """All a checkpoint holds besides networks and optimizer (which change only in updates)."""
+    return {"update": run["update"], "global_step": run["global_step"], "ret_moments": run["ret_moments"],
+            "recent_returns": list(run["recent_returns"]), "rng": get_rng_states()}
+
+
+def checkpoint(run, args):
+    save_atomic({"format": FORMAT, "args": vars(args), "agent": run["agent"].state_dict(),
+                 "optimizer": run["optimizer"].state_dict(), **run["boundary"]},
+                os.path.join(run["dir"], "checkpoint.pt"))
+
+
+def log_update(run, args, agent, optimizer, batch, episodes, losses, new_logprobs, rollout_s, update_s):
+    """One progress row, TensorBoard scalars and a console line per update, whatever lambda_hjb is (the paper
+    plots the HJB loss of PPO too); then the update's checkpoint."""
+    start_step = run["global_step"]
+    run["update"] += 1
+    run["global_step"] += len(batch["obs"])
+    logratio = new_logprobs - batch["logprobs"]  # at each minibatch's step, as CleanRL and SB3 report them
+    ratio = logratio.exp()
+    var_y = batch["returns"].var().item()
+    sps = (run["global_step"] - run["start_step"]) / (time.time() - run["start_time"])
+    for step, episodic_return, length in episodes:
+        run["recent_returns"].append(episodic_return)
+        run["episodes"].writerow((start_step + step, episodic_return, length))
+        run["writer"].add_scalar("charts/episodic_return", episodic_return, start_step + step)
+        run["writer"].add_scalar("charts/episodic_length", length, start_step + step)
+    row = {"update": run["update"], "global_step": run["global_step"], "sps": f"{sps:.1f}",
+           "rollout_s": f"{rollout_s:.3f}", "update_s": f"{update_s:.3f}",
+           "episodic_return": float(np.mean(run["recent_returns"])) if run["recent_returns"] else float("nan"),
+           **losses, "entropy": gaussian_entropy(agent.actor_logstd).item(),
+           "approx_kl": ((ratio - 1) - logratio).mean().item(),
+           "clipfrac": ((ratio - 1).abs() > args.clip_coef).float().mean().item(),
+           "explained_variance": float("nan") if var_y == 0 else
+           1 - (batch["returns"] - batch["values"]).var().item() / var_y,
+           "learning_rate": optimizer.param_groups[0]["lr"]}
+    run["progress"].writerow([row[k] for k in PROGRESS_COLUMNS])
+    run["progress_file"].flush()
+    run["episodes_file"].flush()
+    tags = {"learning_rate": "charts/learning_rate", "mse_u": "losses/value_loss", "mse_f": "losses/hjb_loss",
+            "mse_f_paper": "losses/hjb_loss_paper", "mse_f_consistent": "losses/hjb_loss_consistent",
+            "policy_loss": "losses/policy_loss", "entropy": "losses/entropy", "approx_kl": "losses/approx_kl",
+            "clipfrac": "losses/clipfrac", "explained_variance": "losses/explained_variance"}
+    for key, tag in tags.items():
+        run["writer"].add_scalar(tag, row[key], run["global_step"])
+    run["writer"].add_scalar("charts/SPS", sps, run["global_step"])
+    total = run["num_updates"] * len(batch["obs"])
+    left = (total - run["global_step"]) / max(sps, 1e-9)
+    print(f"update {run['update']}/{run['num_updates']} | step {run['global_step']}/{total} | {sps:.0f} SPS | "
+          f"return(50) {row['episodic_return']:.2f} | mse_u {row['mse_u']:.4g} | mse_f {row['mse_f']:.4g} | "
+          f"left {time.strftime('%H:%M:%S', time.gmtime(left))}", flush=True)
+    if not all(math.isfinite(losses[k]) for k in ("mse_u", "mse_f", "policy_loss")):
+        close_files(run)
+        fail(f"a loss became non-finite at update {run['update']} (mse_u {losses['mse_u']}, mse_f {losses['mse_f']}); "
+             f"lower --lambda-hjb or --learning-rate. Logs so far are in {run['dir']}", code=1)
+    run["boundary"] = boundary_state(run)
+    if (args.checkpoint_every and run["update"] % args.checkpoint_every == 0) or run["update"] == run["num_updates"]:
+        checkpoint(run, args)
+
+
+def close_files(run):
+    for f in (run["envs"], run["writer"], run["progress_file"], run["episodes_file"]):
+        f.close()
+    signal.signal(signal.SIGINT, run["previous_handlers"][0])
+    signal.signal(signal.SIGTERM, run["previous_handlers"][1])
+
+
+def close_run(run, args, agent):
+    """After the last update: model.pt and the deterministic evaluation. After a signal: checkpoint and exit."""
+    if run["stop"]:
+        checkpoint(run, args)  # still under our handler: a second signal now exits, the old checkpoint intact
+        close_files(run)
+        resume = shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run["dir"]])
+        print(f"interrupted at update {run['update']}/{run['num_updates']}; checkpoint in {run['dir']}/checkpoint.pt"
+              f"\nresume with: {resume}", file=sys.stderr)
+        raise SystemExit(128 + run["stop"]["signal"])
+    if args.save_model:
+        torch.save({"format": FORMAT, "args": vars(args), "agent": agent.state_dict()},
+                   os.path.join(run["dir"], "model.pt"))
+    result = write_eval(run["dir"], evaluate(agent, args.env_id, args.eval_episodes, args.seed), args.seed)
+    run["writer"].add_scalar("eval/mean_return", result["mean"], run["global_step"])
+    close_files(run)
+    print(f"deterministic eval over {result['episodes']} episodes: {result['mean']:.2f} +- {result['std']:.2f}; "
+          f"results in {run['dir']}")
+    return run["dir"]
+
+
+def install_stop_handlers():
+    """First SIGINT/SIGTERM: finish the current step, checkpoint, exit. A second one: exit at once."""
+    stop = {}
+
+    def handler(signum, frame):
+        if stop:
+            raise SystemExit(128 + signum)
+        stop["signal"] = signum
+        print(f"\n{signal.Signals(signum).name}: stopping after this step (again to quit now)", file=sys.stderr)
+
+    return stop, (signal.signal(signal.SIGINT, handler), signal.signal(signal.SIGTERM, handler))
+
+
 def resolve_path(path, filename):
     return os.path.join(path, filename) if os.path.isdir(path) else path
 
@@ -405,6 +675,10 @@ def set_rng_states(states):
 
 
 def new_run_dir(args):
+    if args.run_name is not None:  # a name the caller chose (checked free in check_args)
+        path = os.path.join(args.run_dir, args.run_name)
+        os.makedirs(path)
+        return path
     base = os.path.join(args.run_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
     path, i = base, 0
     while os.path.exists(path):  # never write into an existing run
@@ -460,222 +734,6 @@ def write_eval(run_dir, returns, seed):
     with open(os.path.join(run_dir, "eval.json"), "w") as f:
         json.dump(result, f, indent=2)
     return result
-
-
-# ----------------------------------------------------------------------------- training
-def install_stop_handlers():
-    """First SIGINT/SIGTERM: finish the current step, checkpoint, exit. A second one: exit at once."""
-    stop = {}
-
-    def handler(signum, frame):
-        if stop:
-            raise SystemExit(128 + signum)
-        stop["signal"] = signum
-        print(f"\n{signal.Signals(signum).name}: stopping after this step (again to quit now)", file=sys.stderr)
-
-    previous = signal.signal(signal.SIGINT, handler), signal.signal(signal.SIGTERM, handler)
-    return stop, previous
-
-
-def train(args):
-    torch.set_num_threads(args.torch_threads)
-    device = torch.device(args.device)
-    envs, dt = make_envs(args)  # validates env id, spaces and dt before anything is written
-    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-    low, high = envs.single_action_space.low, envs.single_action_space.high
-    T, N, batch_size = args.num_steps, args.num_envs, args.num_steps * args.num_envs
-    num_updates = args.total_timesteps // batch_size
-
-    random.seed(args.seed)  # a resumed run restores the RNG states below
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    agent = Agent(obs_dim, act_dim, args.norm_obs).to(device)
-    optimizer = make_optimizer(agent, args)
-    flat_params = [p for group in optimizer.param_groups for p in group["params"]]
-    base_lrs = [g["lr"] for g in optimizer.param_groups]
-    ret_moments = (torch.zeros(()), torch.ones(()), torch.zeros((), dtype=torch.float64))  # --norm-reward
-    recent_returns, update, global_step = deque(maxlen=50), 0, 0
-
-    if args.resume:
-        ckpt = load_file(args.resume, need="checkpoint")
-        agent.load_state_dict(ckpt["agent"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        ret_moments, update, global_step = ckpt["ret_moments"], ckpt["update"], ckpt["global_step"]
-        recent_returns.extend(ckpt["recent_returns"])
-        set_rng_states(ckpt["rng"])
-        run_dir = os.path.dirname(args.resume)
-        drop_rows_after(os.path.join(run_dir, "progress.csv"), "update", update)
-        drop_rows_after(os.path.join(run_dir, "episodes.csv"), "global_step", global_step)
-        print(f"resuming {run_dir} at update {update}, step {global_step}")
-    else:
-        run_dir = new_run_dir(args)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:  # a resume may have extended --total-timesteps
-        json.dump({"args": vars(args), "dt": dt, "lambda_hjb": args.lambda_hjb, "versions": versions()}, f, indent=2)
-    envs.action_space.seed(args.seed)
-    obs, _ = envs.reset(seed=args.seed + global_step)  # a resumed run starts fresh episodes
-
-    from torch.utils.tensorboard import SummaryWriter  # imported late: slow, and only training needs it
-
-    writer = SummaryWriter(run_dir)
-    progress_file = open(os.path.join(run_dir, "progress.csv"), "a", newline="")
-    episodes_file = open(os.path.join(run_dir, "episodes.csv"), "a", newline="")
-    progress, episodes_log = csv.writer(progress_file), csv.writer(episodes_file)
-    if progress_file.tell() == 0:  # a new run (a resumed one appends)
-        progress.writerow(PROGRESS_COLUMNS)
-        episodes_log.writerow(("global_step", "episodic_return", "episodic_length"))
-
-    def boundary_state():  # all a checkpoint holds besides networks and optimizer (which change only in updates)
-        return {"update": update, "global_step": global_step, "ret_moments": ret_moments,
-                "recent_returns": list(recent_returns), "rng": get_rng_states()}
-
-    def checkpoint(state):
-        save_atomic({"format": FORMAT, "args": vars(args), "agent": agent.state_dict(),
-                     "optimizer": optimizer.state_dict(), **state}, os.path.join(run_dir, "checkpoint.pt"))
-
-    # Rollout storage: numpy for what the env writes each step, so a step costs no tensor allocations.
-    obs_buf, next_obs_buf = np.zeros((T, N, obs_dim), np.float32), np.zeros((T, N, obs_dim), np.float32)
-    actions_buf = np.zeros((T, N, act_dim), np.float32)
-    rewards_buf, ret_buf = np.zeros((T, N), np.float32), np.zeros((T, N), np.float32)
-    terms_buf, truncs_buf = np.zeros((T, N), bool), np.zeros((T, N), bool)
-    ep_return, ep_length, discounted = np.zeros(N), np.zeros(N, int), np.zeros(N)
-    stop, previous_handlers = install_stop_handlers()
-
-    def close():
-        for f in (envs, writer, progress_file, episodes_file):
-            f.close()
-        signal.signal(signal.SIGINT, previous_handlers[0])
-        signal.signal(signal.SIGTERM, previous_handlers[1])
-
-    start_time, start_step = time.time(), global_step
-
-    boundary = boundary_state()  # an interrupt mid-rollout checkpoints this and discards the partial rollout
-    while update < num_updates and not stop:
-        frac = 1.0 - update / num_updates if args.anneal_lr else 1.0
-        for group, lr in zip(optimizer.param_groups, base_lrs):
-            group["lr"] = frac * lr
-
-        # ---- rollout: run pi_theta for T steps (Algorithm 1, line 3)
-        t0 = time.time()
-        episode_rows = []
-        # a ~ N(mu(x), sigma^2): mu + sigma * noise, the noise drawn for the whole rollout at once
-        noise = (agent.actor_logstd.exp() * torch.randn((T, N, act_dim), device=device)).detach().cpu().numpy()
-        policy_mean = numpy_policy_mean(agent)
-        for step in range(T):
-            obs_buf[step] = obs
-            actions_buf[step] = policy_mean(obs_buf[step]) + noise[step]  # stored unclipped; env gets it clipped
-            obs, next_obs_buf[step], reward, terminated, truncated = step_envs(
-                envs, np.clip(actions_buf[step], low, high))
-            rewards_buf[step], terms_buf[step], truncs_buf[step] = reward, terminated, truncated
-            ep_return += reward
-            ep_length += 1
-            global_step += N
-            for i in np.flatnonzero(terminated | truncated):
-                episode_rows.append((global_step, float(ep_return[i]), int(ep_length[i])))
-                recent_returns.append(float(ep_return[i]))
-                ep_return[i], ep_length[i] = 0.0, 0
-            if stop:
-                break
-        if stop:
-            break
-
-        b_obs = torch.from_numpy(obs_buf).to(device).reshape(batch_size, obs_dim)
-        b_next_obs = torch.from_numpy(next_obs_buf).to(device).reshape(batch_size, obs_dim)
-        b_actions = torch.from_numpy(actions_buf).to(device).reshape(batch_size, act_dim)
-        rewards = torch.from_numpy(rewards_buf)
-        if args.norm_reward:  # as SB3's VecNormalize: divide by the std of the running discounted return
-            for t in range(T):
-                discounted = discounted * args.gamma + rewards_buf[t]
-                ret_buf[t] = discounted
-                discounted[terms_buf[t] | truncs_buf[t]] = 0.0
-            ret_moments = update_running_moments(*ret_moments, torch.from_numpy(ret_buf).reshape(-1))
-            rewards = rewards * torch.rsqrt(ret_moments[1] + 1e-8)
-        with torch.no_grad():
-            values = agent.value(b_obs).cpu().reshape(T, N)
-            next_values = agent.value(b_next_obs).cpu().reshape(T, N)
-            b_logprobs = gaussian_logprob(b_actions, agent.mean(b_obs), agent.actor_logstd)
-        # ---- advantages (Algorithm 1, line 4)
-        advantages, returns = compute_gae(rewards, values, next_values, torch.from_numpy(terms_buf),
-                                          torch.from_numpy(truncs_buf), args.gamma, args.gae_lambda)
-        batch = {"obs": b_obs, "next_obs": b_next_obs, "actions": b_actions, "logprobs": b_logprobs,
-                 **{k: v.to(device).reshape(-1) for k, v in (("advantages", advantages), ("returns", returns),
-                                                             ("values", values), ("rewards", rewards))}}
-        b_returns, b_values = batch["returns"], batch["values"]
-        rollout_s = time.time() - t0
-
-        # ---- update (Algorithm 1, lines 5-9), one optimizer over actor and critic as in SB3
-        t0 = time.time()
-        losses, new_logprobs = [], torch.zeros((args.update_epochs, batch_size), device=device)
-        for epoch in range(args.update_epochs):
-            perm = torch.randperm(batch_size, device=device)
-            shuffled = {k: v[perm] for k, v in batch.items()}  # one gather per epoch; minibatches are views
-            for start in range(0, batch_size, args.minibatch_size):
-                mb = {k: v[start:start + args.minibatch_size] for k, v in shuffled.items()}
-                loss, mse_u, mse_f, pg_loss, new_logprob = ppo_hjb_loss(agent, mb, args, dt)
-                optimizer.zero_grad(set_to_none=False)
-                loss.backward()
-                nn.utils.clip_grad_norm_(flat_params, args.max_grad_norm, foreach=True)
-                optimizer.step()
-                losses.append(torch.stack((mse_u, mse_f, pg_loss)).detach())
-                new_logprobs[epoch, perm[start:start + args.minibatch_size]] = new_logprob.detach()
-        update += 1
-        if args.norm_obs:  # frozen during the update above; refreshed for the next rollout
-            agent.obs_mean, agent.obs_var, agent.obs_count = update_running_moments(
-                agent.obs_mean, agent.obs_var, agent.obs_count, b_obs)
-        update_s = time.time() - t0
-
-        # ---- logging: one progress row per update, whatever lambda_hjb is (the paper plots both losses)
-        mean_u, mean_f, mean_pg = torch.stack(losses).mean(0).tolist()
-        logratio = new_logprobs - b_logprobs  # at each minibatch's step, as CleanRL and SB3 report them
-        ratio = logratio.exp()
-        kl = ((ratio - 1) - logratio).mean().item()
-        clipfrac = ((ratio - 1).abs() > args.clip_coef).float().mean().item()
-        var_y = b_returns.var().item()
-        explained_var = float("nan") if var_y == 0 else 1 - (b_returns - b_values).var().item() / var_y
-        sps = (global_step - start_step) / (time.time() - start_time)
-        recent = float(np.mean(recent_returns)) if recent_returns else float("nan")
-        entropy = gaussian_entropy(agent.actor_logstd).item()
-        lr = optimizer.param_groups[0]["lr"]
-        for row in episode_rows:
-            episodes_log.writerow(row)
-            writer.add_scalar("charts/episodic_return", row[1], row[0])
-            writer.add_scalar("charts/episodic_length", row[2], row[0])
-        progress.writerow((update, global_step, f"{sps:.1f}", f"{rollout_s:.3f}", f"{update_s:.3f}", recent, mean_u,
-                           mean_f, mean_pg, entropy, kl, clipfrac, explained_var, lr))
-        progress_file.flush()
-        episodes_file.flush()
-        for tag, value in (("charts/learning_rate", lr), ("charts/SPS", sps), ("losses/value_loss", mean_u),
-                           ("losses/hjb_loss", mean_f), ("losses/policy_loss", mean_pg),
-                           ("losses/entropy", entropy), ("losses/approx_kl", kl),
-                           ("losses/clipfrac", clipfrac), ("losses/explained_variance", explained_var)):
-            writer.add_scalar(tag, value, global_step)
-        left = (num_updates - update) * batch_size / max(sps, 1e-9)
-        print(f"update {update}/{num_updates} | step {global_step}/{num_updates * batch_size} | {sps:.0f} SPS | "
-              f"return(50) {recent:.2f} | mse_u {mean_u:.4g} | mse_f {mean_f:.4g} | "
-              f"left {time.strftime('%H:%M:%S', time.gmtime(left))}", flush=True)
-        if not all(math.isfinite(v) for v in (mean_u, mean_f, mean_pg)):
-            close()
-            fail(f"a loss became non-finite at update {update} (mse_u {mean_u}, mse_f {mean_f}); lower --lambda-hjb "
-                 f"or --learning-rate. Logs so far are in {run_dir}", code=1)
-        boundary = boundary_state()
-        if (args.checkpoint_every and update % args.checkpoint_every == 0) or update == num_updates:
-            checkpoint(boundary)
-
-    if stop:
-        checkpoint(boundary)  # still under our handler: a second signal now exits, the old checkpoint intact
-        close()
-        resume = shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run_dir])
-        print(f"interrupted at update {update}/{num_updates}; checkpoint in {run_dir}/checkpoint.pt\n"
-              f"resume with: {resume}", file=sys.stderr)
-        raise SystemExit(128 + stop["signal"])
-    if args.save_model:
-        torch.save({"format": FORMAT, "args": vars(args), "agent": agent.state_dict()},
-                   os.path.join(run_dir, "model.pt"))
-    result = write_eval(run_dir, evaluate(agent, args.env_id, args.eval_episodes, args.seed), args.seed)
-    writer.add_scalar("eval/mean_return", result["mean"], global_step)
-    close()
-    print(f"deterministic eval over {result['episodes']} episodes: {result['mean']:.2f} +- {result['std']:.2f}; "
-          f"results in {run_dir}")
-    return run_dir
 
 
 if __name__ == "__main__":

@@ -101,20 +101,22 @@ def test_hjb_residual_linear_critic_by_hand(form, output_shape):
     rng = np.random.default_rng(1)
     x, x_next, r = rng.normal(size=(6, 3)), rng.normal(size=(6, 3)), rng.normal(size=6)
     gamma, dt = 0.97, 0.05
-    drift = (x_next - x) / dt if form == "paper" else x_next - x
-    hand = (x @ w + b) * math.log(gamma) + r + drift @ w
-    got = hjbppo.hjb_residual(critic, torch.tensor(x), torch.tensor(x_next), torch.tensor(r), gamma, dt, form)
+    per = 1.0 if form == "paper" else dt  # consistent: gamma and R per step, so ln(gamma) / dt and R / dt
+    hand = ((x @ w + b) * math.log(gamma) + r) / per + (x_next - x) / dt @ w
+    got = hjbppo.hjb_residual(critic, torch.tensor(x), torch.tensor(x_next), torch.tensor(r), gamma, dt)[form]
     assert got.shape == (6,)
     np.testing.assert_allclose(got.detach().numpy(), hand, rtol=1e-12)
 
 
-def test_hjb_residual_vanishes_at_first_order_on_known_solution():
-    # dx/dt = c x, reward rate -q x^2, discount gamma per unit time: V(x) = -p x^2 solves
-    # V ln(gamma) + R + V'(x) c x = 0 with p = q / (-ln(gamma) - 2c). With exact-flow samples
-    # x' = x e^{c dt}, the finite-difference drift is c x + c^2 x dt / 2 + O(dt^2), so the residual
+@pytest.mark.parametrize("form", ["paper", "consistent"])
+def test_hjb_residual_vanishes_at_first_order_on_known_solution(form):
+    # dx/dt = c x, reward rate -q x^2, discount rate rho per unit time: V(x) = -p x^2 solves
+    # -rho V + r + V'(x) c x = 0 with p = q / (rho - 2c). The paper form reads gamma = e^{-rho} and R = r
+    # per second; the consistent form reads them per step, gamma = e^{-rho dt} and R = r dt. With exact-flow
+    # samples x' = x e^{c dt}, the finite-difference drift is c x + c^2 x dt / 2 + O(dt^2), so either residual
     # is V'(x) c^2 x dt / 2 = -p c^2 x^2 dt + O(dt^2): first order in dt.
-    c, q, gamma = -0.5, 1.0, 0.9
-    p = q / (-math.log(gamma) - 2 * c)
+    c, q, rho = -0.5, 1.0, -math.log(0.9)
+    p = q / (rho - 2 * c)
     x = torch.linspace(-2, 2, 9, dtype=torch.float64)[:, None]
 
     def critic(z):
@@ -123,7 +125,8 @@ def test_hjb_residual_vanishes_at_first_order_on_known_solution():
     residuals = []
     for dt in (0.1, 0.05, 0.025, 0.0125):
         x_next = x * math.exp(c * dt)
-        res = hjbppo.hjb_residual(critic, x, x_next, -q * x[:, 0] ** 2, gamma, dt, "paper")
+        per = 1.0 if form == "paper" else dt
+        res = hjbppo.hjb_residual(critic, x, x_next, -q * x[:, 0] ** 2 * per, math.exp(-rho * per), dt)[form]
         leading = -p * c**2 * x[:, 0] ** 2 * dt
         assert torch.allclose(res, leading, rtol=0.1, atol=1e-12)
         residuals.append(res.abs().max().item())
@@ -132,7 +135,7 @@ def test_hjb_residual_vanishes_at_first_order_on_known_solution():
 
 
 def mse_f_of(agent, obs, next_obs, rewards, lam):
-    return lam * hjbppo.hjb_residual(agent.value, obs, next_obs, rewards, 0.99, 0.02).pow(2).mean()
+    return lam * hjbppo.hjb_residual(agent.value, obs, next_obs, rewards, 0.99, 0.02)["paper"].pow(2).mean()
 
 
 def test_mse_f_gradient_reaches_critic_only_and_matches_finite_differences():
@@ -250,6 +253,8 @@ def test_minibatch_loss_and_step_equal_plain_reference(tmp_path):
     (gx,) = torch.autograd.grad(agent.value(x).sum(), x, create_graph=True)
     res = agent.value(x) * math.log(0.99) + mb["rewards"] + (gx * (mb["next_obs"] - mb["obs"]) / dt).sum(-1)
     mse_f = (res**2).mean()
+    res_consistent = (agent.value(x) * math.log(0.99) + mb["rewards"]) / dt + (gx * (mb["next_obs"] - mb["obs"])
+                                                                             / dt).sum(-1)
     ref_loss = pg + 0.5 * mse_u + 0.3 * mse_f - 0.01 * entropy
     ref_grads = torch.autograd.grad(ref_loss, list(agent.parameters()))
 
@@ -257,10 +262,12 @@ def test_minibatch_loss_and_step_equal_plain_reference(tmp_path):
     np.testing.assert_allclose(rollout_mean, agent.mean(mb["obs"]).detach().numpy(), rtol=1e-10, atol=1e-12)
 
     params_before = {name: p.detach().clone() for name, p in agent.named_parameters()}
-    loss, got_u, got_f, got_pg, got_logprob = hjbppo.ppo_hjb_loss(agent, mb, args, dt)
+    loss, parts, got_logprob = hjbppo.ppo_hjb_loss(agent, mb, args, dt)
     assert torch.allclose(got_logprob, logprob, rtol=1e-12)
     assert torch.allclose(hjbppo.gaussian_entropy(agent.actor_logstd), entropy, rtol=1e-12)
-    for got, ref in ((loss, ref_loss), (got_u, mse_u), (got_f, mse_f), (got_pg, pg)):
+    assert list(parts) == list(hjbppo.LOSS_COLUMNS)
+    for got, ref in ((loss, ref_loss), (parts["mse_u"], mse_u), (parts["mse_f"], mse_f), (parts["mse_f_paper"], mse_f),
+                     (parts["mse_f_consistent"], (res_consistent**2).mean()), (parts["policy_loss"], pg)):
         assert got.item() == pytest.approx(ref.item(), rel=1e-10)
     grads = torch.autograd.grad(loss, list(agent.parameters()))
     for got, ref in zip(grads, ref_grads):
@@ -312,7 +319,7 @@ def test_stored_next_obs_at_truncation_is_the_final_obs():
     rng = np.random.default_rng(0)
     for t in range(50):
         action = rng.uniform(-1, 1, size=(2, 2)).astype(np.float32)
-        obs, next_obs, _, term, trunc = hjbppo.step_envs(envs, action)
+        obs, next_obs, _, term, trunc, _ = hjbppo.step_envs(envs, action)
         ref_next = np.stack([r.step(action[i])[0] for i, r in enumerate(refs)])
         np.testing.assert_allclose(next_obs, ref_next)  # the real x_{t+1}, every step
     assert trunc.all() and not term.any()  # Reacher-v4 truncates at 50 steps
@@ -345,7 +352,8 @@ def test_short_real_run_writes_everything(tmp_path, env_id, lam):
     rows = read_csv(os.path.join(run_dir, "progress.csv"))
     assert [int(r["global_step"]) for r in rows] == [128, 256]
     for r in rows:
-        for col in ("mse_u", "mse_f", "policy_loss", "entropy", "approx_kl"):
+        assert r["mse_f"] == r["mse_f_paper"]  # the default form is trained; both are logged
+        for col in ("mse_u", "mse_f", "mse_f_paper", "mse_f_consistent", "policy_loss", "entropy", "approx_kl"):
             assert math.isfinite(float(r[col])), col
     episodes = read_csv(os.path.join(run_dir, "episodes.csv"))
     if env_id == "Reacher-v4":  # only truncations, every 50 steps
@@ -356,6 +364,17 @@ def test_short_real_run_writes_everything(tmp_path, env_id, lam):
     config = json.loads(open_text(run_dir, "config.json"))
     assert config["lambda_hjb"] == float(lam) and config["dt"] == gym.make(env_id).unwrapped.dt
     assert any(f.startswith("events") for f in os.listdir(run_dir))
+
+
+def test_run_name_and_consistent_form(tmp_path, capsys):
+    run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "256", "--hjb-form", "consistent",
+                                    "--run-name", "task/seed1"))
+    assert run_dir == str(tmp_path / "task" / "seed1")
+    rows = read_csv(os.path.join(run_dir, "progress.csv"))
+    assert all(r["mse_f"] == r["mse_f_consistent"] != r["mse_f_paper"] for r in rows)  # trains what it names
+    with pytest.raises(SystemExit) as exc:  # a named directory is never reused
+        run_args(tmp_path, "--run-name", "task/seed1")
+    assert exc.value.code == 2 and "exists" in capsys.readouterr().err
 
 
 def test_same_seed_gives_identical_progress(tmp_path):
