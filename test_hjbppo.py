@@ -595,3 +595,82 @@ def test_eval_is_repeatable_and_rejects_bad_files(tmp_path, capsys):
             err = capsys.readouterr().err.strip().splitlines()
             assert len(err) == 1 and err[0].startswith("hjbppo.py: error:"), err
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")} == before
+
+
+# ----------------------------------------------------------------------------- end to end against Stable-Baselines3
+def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
+    """--lambda-hjb 0 is SB3's PPO: one whole iteration (a 2048-step HalfCheetah rollout crossing two truncations,
+    GAE, the 10-epoch update) of each, from the same weights, env seed, Gaussian noise and minibatch order."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.distributions import DiagGaussianDistribution
+    from stable_baselines3.common.env_util import make_vec_env
+
+    seed, T = 3, 2048
+    args = hjbppo.parse_args(["--env-id", "HalfCheetah-v4", "--lambda-hjb", "0", "--seed", str(seed)])
+    model = PPO("MlpPolicy", make_vec_env("HalfCheetah-v4", n_envs=1, seed=seed), seed=seed, device="cpu")
+    policy = model.policy
+    envs, dt = hjbppo.make_envs(args)
+    agent = hjbppo.Agent(17, 6)
+    with torch.no_grad():  # SB3's initial weights into hjbppo's agent
+        for ours, theirs in ((agent.actor_mean, [*policy.mlp_extractor.policy_net[::2], policy.action_net]),
+                             (agent.critic, [*policy.mlp_extractor.value_net[::2], policy.value_net])):
+            for layer, source in zip(ours[::2], theirs, strict=True):
+                layer.weight.copy_(source.weight)
+                layer.bias.copy_(source.bias)
+        agent.actor_logstd.copy_(policy.log_std)
+    initial = {k: v.clone() for k, v in agent.state_dict().items()}
+    optimizer = hjbppo.make_optimizer(agent, args)
+    g = torch.Generator().manual_seed(11)
+    eps = torch.randn((T, 1, 6), generator=g)
+    perms = [torch.randperm(T, generator=g) for _ in range(args.update_epochs)]
+
+    # SB3, with the noise injected into its Gaussian and the minibatch order into its buffer
+    rows = iter(eps[:, 0])
+    monkeypatch.setattr(DiagGaussianDistribution, "sample",
+                        lambda self: self.distribution.loc + next(rows) * self.distribution.scale)
+    _, callback = model._setup_learn(T, callback=None)
+    callback.on_training_start(locals(), globals())
+    model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=T)
+    buf = model.rollout_buffer
+    sb3 = {k: getattr(buf, k)[:, 0].copy() for k in ("observations", "actions", "rewards", "values", "log_probs",
+                                                      "advantages", "returns", "episode_starts")}
+    order = iter(perms)
+    monkeypatch.setattr(np.random, "permutation", lambda n: next(order).numpy())
+    model.train()
+
+    # hjbppo, the same iteration through its own functions. Its rollout acts with a numpy copy of the actor, whose
+    # float32 rounding differs from torch's by ~1e-8; MuJoCo's contacts amplify that to 1e-3 within 60 steps, so
+    # here the rollout acts with the torch actor (SB3's arithmetic) and the numpy copy is checked against it below.
+    fast_mean = hjbppo.numpy_policy_mean
+    monkeypatch.setattr(hjbppo, "numpy_policy_mean", lambda a: lambda x: a.mean(torch.from_numpy(x)).detach().numpy())
+    obs, _ = envs.reset(seed=seed)
+    rollout, _, episodes = hjbppo.collect_rollout(envs, agent, obs, eps)
+    batch = hjbppo.compute_advantages(agent, rollout, args)
+    with torch.no_grad():
+        v_final = agent.value(torch.from_numpy(rollout["next_obs"][:, 0])).numpy()  # before the update changes V
+    hjbppo.update_networks(agent, optimizer, batch, perms, args, dt)
+
+    trunc = rollout["truncations"][:, 0]
+    assert trunc.sum() == 2 and not rollout["terminations"].any() and [e[0] for e in episodes] == [1000, 2000]
+    np.testing.assert_array_equal(sb3["episode_starts"][1:], trunc[:-1])
+    np.testing.assert_array_equal(rollout["actions"][:, 0], sb3["actions"])
+    # hjbppo stores observations as float32, SB3 as float64; both networks see float32
+    np.testing.assert_allclose(rollout["obs"][:, 0], sb3["observations"], rtol=6e-8, atol=0)
+    # SB3 folds the truncation bootstrap into the reward (R + gamma V(final obs)); hjbppo keeps it in GAE's delta
+    bootstrap = np.where(trunc, args.gamma * v_final, 0.0)
+    np.testing.assert_allclose(rollout["rewards"][:, 0] + bootstrap, sb3["rewards"], rtol=0, atol=5e-7)
+    for ours, theirs, atol in (("values", "values", 2e-6), ("logprobs", "log_probs", 2e-6),
+                               ("advantages", "advantages", 1e-5), ("returns", "returns", 1e-5)):
+        np.testing.assert_allclose(batch[ours].numpy(), sb3[theirs], rtol=0, atol=atol, err_msg=ours)
+    pairs = [(agent.actor_logstd, policy.log_std, initial["actor_logstd"])]
+    for ours, theirs, name in ((agent.actor_mean, [*policy.mlp_extractor.policy_net[::2], policy.action_net],
+                                "actor_mean"), (agent.critic, [*policy.mlp_extractor.value_net[::2], policy.value_net],
+                                                "critic")):
+        for i, (layer, source) in enumerate(zip(ours[::2], theirs)):
+            pairs += [(layer.weight, source.weight, initial[f"{name}.{2 * i}.weight"]),
+                      (layer.bias, source.bias, initial[f"{name}.{2 * i}.bias"])]
+    for ours, theirs, before in pairs:  # the update moved every tensor, and both programs moved it alike
+        assert (ours - before).abs().max() > 1e-4
+        torch.testing.assert_close(ours, theirs, rtol=0, atol=5e-7)
+    np.testing.assert_allclose(fast_mean(agent)(rollout["obs"][:, 0]), agent.mean(torch.from_numpy(
+        rollout["obs"][:, 0])).detach().numpy(), rtol=0, atol=1e-6)  # the numpy actor: rounding apart, the same

@@ -1,0 +1,148 @@
+"""The replication sweep: a grid of (task, variant, seed) runs, restartable, on this machine or a SLURM cluster.
+
+    python benchmarks/replicate.py                                 # the study (defaults), 2 runs at a time here
+    python benchmarks/replicate.py --launcher slurm --partition P  # the same runs as a SLURM job array (submitit)
+
+Variants: ppo (--lambda-hjb 0), hjbppo (Table 2 lambda, eq. (6) as printed), hjbppo-consistent (Table 2 lambda,
+--hjb-form consistent), and sb3-ppo (Stable-Baselines3's PPO with its defaults, benchmarks/sb3_ppo.py; run only
+on --sb3-tasks, as an anchor for "--lambda-hjb 0 is the paper's PPO").
+
+Each run is its own process with one torch thread, writing results/<task>/<variant>/seed<k>/. Running the same
+command again continues: a run with eval.json is done and skipped, one with a checkpoint resumes (hjbppo
+checkpoints every 10 updates here), anything else starts over (an sb3-ppo run always does: it has no resume).
+A failed run is reported with its last line and the sweep goes on; the exit status is 1 if any run failed.
+"""
+import argparse
+import concurrent.futures
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+TASKS = ("HalfCheetah-v4", "Ant-v4", "Reacher-v4", "Swimmer-v4", "InvertedDoublePendulum-v4")
+VARIANT_FLAGS = {"ppo": ["--lambda-hjb", "0"], "hjbppo": [], "hjbppo-consistent": ["--hjb-form", "consistent"]}
+VARIANTS = (*VARIANT_FLAGS, "sb3-ppo")
+SB3_TASKS = ("HalfCheetah-v4", "Reacher-v4")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--tasks", nargs="+", default=list(TASKS))
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    p.add_argument("--sb3-tasks", nargs="*", default=list(SB3_TASKS), help="the tasks sb3-ppo runs on")
+    p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3, 4, 5])
+    p.add_argument("--total-timesteps", type=int, default=1_000_000)
+    p.add_argument("--results", default="results", help="where the runs go (relative: to the current directory)")
+    p.add_argument("--launcher", choices=("local", "slurm"), default="local")
+    p.add_argument("--workers", type=int, default=os.cpu_count(), help="local: runs at a time")
+    p.add_argument("--partition", default=None, help="slurm: partition (None: the cluster's default)")
+    p.add_argument("--time-min", type=int, default=90, help="slurm: time limit per run, minutes")
+    p.add_argument("--cpus-per-run", type=int, default=1, help="slurm: CPUs per run")
+    p.add_argument("--mem-gb", type=float, default=2, help="slurm: memory per run, GB")
+    p.add_argument("--array-parallelism", type=int, default=64, help="slurm: runs of the array at a time")
+    args = p.parse_args(argv)
+    if args.workers < 1 or args.total_timesteps < 2048:
+        p.error("--workers must be >= 1 and --total-timesteps >= 2048 (one rollout)")
+    return args
+
+
+def grid(args):
+    """Seed-major order, so that a partial sweep covers every (task, variant) with its first seeds."""
+    return [(task, variant, seed) for seed in args.seeds for task in args.tasks for variant in args.variants
+            if variant != "sb3-ppo" or task in args.sb3_tasks]
+
+
+def run_dir_of(results, task, variant, seed):
+    return os.path.join(results, task, variant, f"seed{seed}")
+
+
+def run_one(task, variant, seed, total_timesteps, results):
+    """Finish one run (skip, resume or start it); return (status, seconds, last line). Runs on a worker or a node."""
+    run_dir = run_dir_of(results, task, variant, seed)
+    if os.path.exists(os.path.join(run_dir, "eval.json")):
+        return "skipped", 0.0, "already finished"
+    if variant == "sb3-ppo":
+        shutil.rmtree(run_dir, ignore_errors=True)
+        cmd = [os.path.join(HERE, "sb3_ppo.py"), "--env-id", task, "--seed", str(seed),
+               "--total-timesteps", str(total_timesteps), "--run-dir", run_dir]
+    elif os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
+        cmd = [os.path.join(ROOT, "hjbppo.py"), "--resume", run_dir, "--total-timesteps", str(total_timesteps)]
+    else:
+        shutil.rmtree(run_dir, ignore_errors=True)  # a run killed before its first checkpoint starts over
+        cmd = [os.path.join(ROOT, "hjbppo.py"), "--env-id", task, *VARIANT_FLAGS[variant], "--seed", str(seed),
+               "--total-timesteps", str(total_timesteps), "--run-dir", os.path.dirname(run_dir),
+               "--run-name", os.path.basename(run_dir), "--torch-threads", "1", "--checkpoint-every", "10"]
+    t0 = time.time()
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+    proc = subprocess.run([sys.executable, *cmd], capture_output=True, text=True, env=env, check=False)
+    lines = (proc.stdout + proc.stderr).strip().splitlines() or ["(no output)"]
+    ok = proc.returncode == 0 and os.path.exists(os.path.join(run_dir, "eval.json"))
+    return ("done" if ok else f"failed (exit {proc.returncode})"), time.time() - t0, lines[-1]
+
+
+def report(results_iter, total):
+    """A line per finished run: runs done / total, failures, estimated time left. Returns the failures."""
+    failures, durations, done, start = [], [], 0, time.time()
+    for (task, variant, seed), (status, seconds, last) in results_iter:
+        done += 1
+        if status.startswith("failed"):
+            failures.append(f"{task}/{variant}/seed{seed}: {status}: {last}")
+        if status != "skipped":
+            durations.append(seconds)
+        rate = durations and (time.time() - start) / len(durations)  # wall seconds per run, all workers together
+        left = f"{(total - done) * rate / 3600:.1f} h left" if durations else "time left unknown"
+        print(f"[{done}/{total}] {task}/{variant}/seed{seed}: {status} in {seconds / 60:.1f} min | "
+              f"failures {len(failures)} | {left}" + (f"\n    {last}" if status.startswith("failed") else ""),
+              flush=True)
+    return failures
+
+
+def run_local(runs, args):
+    with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:  # threads: each run is a subprocess
+        futures = {pool.submit(run_one, *run, args.total_timesteps, args.results): run for run in runs}
+        return report(((futures[f], f.result()) for f in concurrent.futures.as_completed(futures)), len(runs))
+
+
+def run_slurm(runs, args):
+    import submitit
+
+    executor = submitit.AutoExecutor(folder=os.path.join(args.results, ".submitit", "%j"), cluster="slurm")
+    executor.update_parameters(timeout_min=args.time_min, cpus_per_task=args.cpus_per_run, mem_gb=args.mem_gb,
+                               slurm_array_parallelism=args.array_parallelism, name="hjbppo-replicate",
+                               **({"slurm_partition": args.partition} if args.partition else {}))
+    tasks, variants, seeds = zip(*runs)
+    n = len(runs)
+    jobs = executor.map_array(run_one, tasks, variants, seeds, [args.total_timesteps] * n, [args.results] * n)
+    print(f"submitted {n} runs as SLURM job array {jobs[0].job_id.split('_')[0]}", flush=True)
+
+    def finished():
+        pending = dict(zip(jobs, runs))
+        while pending:
+            for job in [j for j in pending if j.done()]:
+                run = pending.pop(job)
+                try:
+                    yield run, job.result()
+                except Exception as e:  # the job itself died (time limit, node failure): one line, go on
+                    yield run, ("failed (job)", 0.0, str(e).strip().splitlines()[-1])
+            time.sleep(2)
+
+    return report(finished(), n)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    runs = grid(args)
+    print(f"{len(runs)} runs of {args.total_timesteps} steps into {args.results} ({args.launcher})", flush=True)
+    failures = (run_local if args.launcher == "local" else run_slurm)(runs, args)
+    print(f"finished: {len(runs) - len(failures)}/{len(runs)} runs complete, {len(failures)} failed")
+    for line in failures:
+        print("  " + line)
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
