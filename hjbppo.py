@@ -146,7 +146,7 @@ def check_args(args):
         fail(f"--minibatch-size {args.minibatch_size} exceeds the rollout of {batch} steps; lower it")
     if args.total_timesteps < batch:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({batch}); raise it")
-    if args.run_name is not None and os.path.exists(os.path.join(args.run_dir, args.run_name)):
+    if args.run_name is not None and not args.resume and os.path.exists(os.path.join(args.run_dir, args.run_name)):
         fail(f"{os.path.join(args.run_dir, args.run_name)} exists; pick another --run-name or --resume it")
     return args
 

@@ -375,6 +375,8 @@ def test_run_name_and_consistent_form(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:  # a named directory is never reused
         run_args(tmp_path, "--run-name", "task/seed1")
     assert exc.value.code == 2 and "exists" in capsys.readouterr().err
+    assert hjbppo.train(hjbppo.parse_args(["--resume", run_dir, "--total-timesteps", "384"])) == run_dir  # but resumed
+    assert [int(r["update"]) for r in read_csv(os.path.join(run_dir, "progress.csv"))] == [1, 2, 3]
 
 
 def test_same_seed_gives_identical_progress(tmp_path):

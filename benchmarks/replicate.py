@@ -9,7 +9,7 @@ on --sb3-tasks, as an anchor for "--lambda-hjb 0 is the paper's PPO").
 
 Each run is its own process with one torch thread, writing results/<task>/<variant>/seed<k>/. Running the same
 command again continues: a run with eval.json is done and skipped, one with a checkpoint resumes (hjbppo
-checkpoints every 10 updates here), anything else starts over (an sb3-ppo run always does: it has no resume).
+checkpoints every --checkpoint-every updates, 10 by default), anything else starts over (an sb3-ppo run always does: it has no resume).
 A failed run is reported with its last line and the sweep goes on; the exit status is 1 if any run failed.
 """
 import argparse
@@ -37,6 +37,7 @@ def parse_args(argv=None):
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3, 4, 5])
     p.add_argument("--total-timesteps", type=int, default=1_000_000)
     p.add_argument("--results", default="results", help="where the runs go (relative: to the current directory)")
+    p.add_argument("--checkpoint-every", type=int, default=10, help="hjbppo updates between checkpoints")
     p.add_argument("--launcher", choices=("local", "slurm"), default="local")
     p.add_argument("--workers", type=int, default=os.cpu_count(), help="local: runs at a time")
     p.add_argument("--partition", default=None, help="slurm: partition (None: the cluster's default)")
@@ -45,8 +46,8 @@ def parse_args(argv=None):
     p.add_argument("--mem-gb", type=float, default=2, help="slurm: memory per run, GB")
     p.add_argument("--array-parallelism", type=int, default=64, help="slurm: runs of the array at a time")
     args = p.parse_args(argv)
-    if args.workers < 1 or args.total_timesteps < 2048:
-        p.error("--workers must be >= 1 and --total-timesteps >= 2048 (one rollout)")
+    if args.workers < 1 or args.total_timesteps < 2048 or args.checkpoint_every < 1:
+        p.error("--workers and --checkpoint-every must be >= 1, --total-timesteps >= 2048 (one rollout)")
     return args
 
 
@@ -60,7 +61,7 @@ def run_dir_of(results, task, variant, seed):
     return os.path.join(results, task, variant, f"seed{seed}")
 
 
-def run_one(task, variant, seed, total_timesteps, results):
+def run_one(task, variant, seed, total_timesteps, results, checkpoint_every=10):
     """Finish one run (skip, resume or start it); return (status, seconds, last line). Runs on a worker or a node."""
     run_dir = run_dir_of(results, task, variant, seed)
     if os.path.exists(os.path.join(run_dir, "eval.json")):
@@ -75,7 +76,7 @@ def run_one(task, variant, seed, total_timesteps, results):
         shutil.rmtree(run_dir, ignore_errors=True)  # a run killed before its first checkpoint starts over
         cmd = [os.path.join(ROOT, "hjbppo.py"), "--env-id", task, *VARIANT_FLAGS[variant], "--seed", str(seed),
                "--total-timesteps", str(total_timesteps), "--run-dir", os.path.dirname(run_dir),
-               "--run-name", os.path.basename(run_dir), "--torch-threads", "1", "--checkpoint-every", "10"]
+               "--run-name", os.path.basename(run_dir), "--torch-threads", "1", "--checkpoint-every", str(checkpoint_every)]
     t0 = time.time()
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
     proc = subprocess.run([sys.executable, *cmd], capture_output=True, text=True, env=env, check=False)
@@ -103,7 +104,8 @@ def report(results_iter, total):
 
 def run_local(runs, args):
     with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:  # threads: each run is a subprocess
-        futures = {pool.submit(run_one, *run, args.total_timesteps, args.results): run for run in runs}
+        futures = {pool.submit(run_one, *run, args.total_timesteps, args.results, args.checkpoint_every): run
+                   for run in runs}
         return report(((futures[f], f.result()) for f in concurrent.futures.as_completed(futures)), len(runs))
 
 
@@ -116,7 +118,8 @@ def run_slurm(runs, args):
                                **({"slurm_partition": args.partition} if args.partition else {}))
     tasks, variants, seeds = zip(*runs)
     n = len(runs)
-    jobs = executor.map_array(run_one, tasks, variants, seeds, [args.total_timesteps] * n, [args.results] * n)
+    jobs = executor.map_array(run_one, tasks, variants, seeds, [args.total_timesteps] * n, [args.results] * n,
+                              [args.checkpoint_every] * n)
     print(f"submitted {n} runs as SLURM job array {jobs[0].job_id.split('_')[0]}", flush=True)
 
     def finished():

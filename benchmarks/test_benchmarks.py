@@ -1,0 +1,141 @@
+"""Tests of the sweep (local and a real SLURM), its restart after a kill, and the study's statistics."""
+import csv
+import itertools
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import plot  # noqa: E402
+
+TINY = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--seeds", "1", "--total-timesteps", "2048"]
+TIMING = {"sps", "rollout_s", "update_s"}
+
+
+def sweep(*argv, **kwargs):
+    return subprocess.run([sys.executable, os.path.join(HERE, "replicate.py"), *argv], capture_output=True, text=True,
+                          check=False, **kwargs)
+
+
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def run_files(results, task, variant, seed):
+    """What a run leaves that must not depend on where it ran: logs less timing, and the evaluation."""
+    d = os.path.join(results, task, variant, f"seed{seed}")
+    progress = [{k: v for k, v in r.items() if k not in TIMING} for r in read_csv(os.path.join(d, "progress.csv"))]
+    with open(os.path.join(d, "eval.json")) as f:
+        return progress, read_csv(os.path.join(d, "episodes.csv")), json.load(f)
+
+
+@pytest.fixture(scope="module")
+def local_results(tmp_path_factory):
+    results = str(tmp_path_factory.mktemp("local"))
+    proc = sweep(*TINY, "--results", results, "--launcher", "local", "--workers", "2")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return results
+
+
+def slurm_available():
+    if shutil.which("sbatch") is None:
+        return False
+    return subprocess.run(["sinfo", "-h"], capture_output=True, check=False).returncode == 0
+
+
+@pytest.mark.skipif(not slurm_available(), reason="no SLURM here: sbatch/sinfo missing or no controller answers "
+                                                  "(bash benchmarks/slurm_cluster.sh starts one)")
+def test_slurm_launcher_gives_the_local_launchers_results(local_results, tmp_path):
+    proc = sweep(*TINY, "--results", str(tmp_path), "--launcher", "slurm", "--time-min", "10", timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "SLURM job array" in proc.stdout and "2/2 runs complete" in proc.stdout
+    for variant in ("ppo", "hjbppo"):
+        assert run_files(str(tmp_path), "Reacher-v4", variant, 1) == run_files(local_results, "Reacher-v4", variant, 1)
+
+
+def test_killed_sweep_rerun_finishes_every_run_once(tmp_path):
+    argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--seeds", "1", "--total-timesteps", "16384",
+            "--checkpoint-every", "2", "--results", str(tmp_path), "--workers", "2"]
+    proc = subprocess.Popen([sys.executable, os.path.join(HERE, "replicate.py"), *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    progress = [tmp_path / "Reacher-v4" / v / "seed1" / "progress.csv" for v in ("ppo", "hjbppo")]
+    deadline = time.time() + 300
+    while time.time() < deadline and not any(p.exists() and len(p.read_text().splitlines()) > 4 for p in progress):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its runs, at once, as a machine going away would
+    proc.wait()
+    assert any(p.exists() and len(read_csv(p)) >= 4 for p in progress), "no run got past its second checkpoint"
+    assert not any((p.parent / "eval.json").exists() for p in progress), "the kill came too late to test anything"
+    rerun = sweep(*argv, timeout=600)
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    assert "2/2 runs complete, 0 failed" in rerun.stdout
+    for p in progress:
+        assert [int(r["update"]) for r in read_csv(p)] == list(range(1, 9))  # every update once
+        steps = [int(r["global_step"]) for r in read_csv(p.parent / "episodes.csv")]
+        assert steps == sorted(set(steps)) and steps[-1] <= 16384  # no episode logged twice
+        assert (p.parent / "eval.json").exists()
+    again = sweep(*argv, timeout=120)  # a finished sweep is all skips
+    assert again.returncode == 0 and again.stdout.count(": skipped") == 2
+
+
+def test_a_failing_run_is_reported_and_the_sweep_goes_on(tmp_path):
+    blocker = tmp_path / "Reacher-v4" / "hjbppo"
+    blocker.mkdir(parents=True)
+    (blocker / "seed1").write_text("a file where the run directory should go")
+    proc = sweep(*TINY, "--results", str(tmp_path), timeout=300)
+    assert proc.returncode == 1
+    assert "Reacher-v4/hjbppo/seed1: failed" in proc.stdout and "1/2 runs complete, 1 failed" in proc.stdout
+    assert (tmp_path / "Reacher-v4" / "ppo" / "seed1" / "eval.json").exists()
+
+
+# ----------------------------------------------------------------------------- statistics
+def test_scores_match_the_logs_by_hand(local_results):
+    d = os.path.join(local_results, "Reacher-v4", "ppo", "seed1")
+    (run,) = plot.load(local_results)[0][("Reacher-v4", "ppo")]
+    episodes, progress = read_csv(os.path.join(d, "episodes.csv")), read_csv(os.path.join(d, "progress.csv"))
+    last_step = int(progress[-1]["global_step"])
+    final = [float(e["episodic_return"]) for e in episodes if int(e["global_step"]) > last_step - 100_000]
+    got = plot.scores(run)
+    assert got["final"] == pytest.approx(sum(final) / len(final))
+    assert got["auc"] == pytest.approx(sum(float(r["episodic_return"]) for r in progress) / len(progress))
+    assert got["init"] == float(progress[0]["episodic_return"])
+    with open(os.path.join(d, "eval.json")) as f:
+        assert got["eval"] == json.load(f)["mean"]
+
+
+def test_probability_of_improvement_and_verdicts():
+    x, y = np.array([[3.0], [5.0], [1.0], [4.0], [9.0]]), np.array([[2.0], [4.0], [6.0], [0.0], [4.0]])
+    by_hand = np.mean([1.0 if a > b else 0.5 if a == b else 0.0 for a, b in itertools.product(x[:, 0], y[:, 0])])
+    p, (lo, hi) = plot.poi(x, y)
+    assert p == pytest.approx(by_hand) and lo <= p <= hi
+    assert plot.poi(y + 100, y)[1][0] > 0.5 and plot.poi(y - 100, y)[1][1] < 0.5  # disjoint samples
+    assert plot.verdict(0.6, 0.9, 5) == "supported" and plot.verdict(0.1, 0.4, 5) == "contradicted"
+    assert plot.verdict(0.3, 0.8, 5) == "inconclusive at 5 seeds"
+    assert plot.verdict(0.3, 0.8, 5, anchor=True) == "indistinguishable at 5 seeds"
+
+
+def test_plot_draws_a_partial_sweep_and_lists_what_is_missing(local_results, tmp_path):
+    results = tmp_path / "results"
+    shutil.copytree(local_results, results)
+    unfinished = results / "Reacher-v4" / "hjbppo" / "seed2"
+    shutil.copytree(results / "Reacher-v4" / "hjbppo" / "seed1", unfinished)
+    (unfinished / "eval.json").unlink()
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "plot.py"), "--results", str(results)],
+                          capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stderr
+    figures = sorted(os.listdir(results / "figures"))
+    assert figures == ["bellman_loss.png", "hjb_loss_consistent.png", "hjb_loss_paper.png", "rewards_Reacher-v4.png",
+                       "rewards_grid.png"]
+    assert all((results / "figures" / f).stat().st_size > 10_000 for f in figures)
+    summary = (results / "summary.md").read_text()
+    assert "Unfinished or missing runs: Reacher-v4/hjbppo/seed2" in summary
+    assert "| Reacher-v4 | hjbppo | 1 |" in summary  # the unfinished seed does not count
