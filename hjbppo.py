@@ -24,12 +24,15 @@ import shlex
 import signal
 import sys
 import time
+import warnings
 from collections import deque
 
 import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
+
+warnings.filterwarnings("ignore", r".*is out of date", DeprecationWarning)  # one short note instead: check_args
 
 # Paper, Table 2: lambda_HJB per MuJoCo v4 task.
 PAPER_LAMBDA_HJB = {"Ant-v4": 0.1, "HalfCheetah-v4": 0.1, "Humanoid-v4": 1e-4, "HumanoidStandup-v4": 1.0,  # HJBPPO
@@ -90,6 +93,10 @@ def parse_args(argv=None):
     a("--run-name", default=None, help="run directory inside --run-dir (must not exist); "
       "None: <env>__<exp-name>__<seed>__<unix time>")
     a("--save-model", action=argparse.BooleanOptionalAction, default=True, help="write model.pt at the end")
+    a("--capture-video", action="store_true", help="record the evaluation episodes to <run>/videos/ as MP4")
+    a("--track", action="store_true", help="log to Weights & Biases, as CleanRL does (pip install wandb)")
+    a("--wandb-project-name", default="hjbppo", help="W&B project")
+    a("--wandb-entity", default=None, help="W&B team or user; None: your default")
     a("--eval-episodes", type=int, default=10, help="deterministic episodes u(x) = mu(x) at the end / with --eval")
     a("--checkpoint-every", type=int, default=50,
       help="updates between checkpoints (0: only at the end and on interrupt)")
@@ -102,29 +109,29 @@ def parse_args(argv=None):
     if args.resume:
         if args.eval:
             fail("--resume and --eval exclude each other")
-        args = merge_resume_args(args.resume, given)
+        args = merge_resume_args(args.resume, given, vars(args))
     if args.eval:
         if not args.eval_episodes > 0:
             fail(f"--eval-episodes must be positive, got {args.eval_episodes}")
         return args
-    return check_args(args)
+    return check_machine(check_args(args))
 
 
-def merge_resume_args(path, given):
+def merge_resume_args(path, given, defaults):
     saved = load_file(path, need="checkpoint")["args"]
     for k, v in given.items():
         if k not in ("resume", "total_timesteps") and saved.get(k) != v:
             fail(f"--{k.replace('_', '-')} {v} contradicts the resumed run's {saved.get(k)}; drop the flag")
     saved.update(resume=resolve_path(path, "checkpoint.pt"), total_timesteps=given.get(
         "total_timesteps", saved["total_timesteps"]))
-    return argparse.Namespace(**{"run_name": None, **saved})
+    return argparse.Namespace(**{**defaults, **saved})  # defaults: flags newer than the checkpoint
 
 
 def check_args(args):
-    if args.lambda_hjb is None:  # HJBPPO
-        if args.env_id not in PAPER_LAMBDA_HJB:  # HJBPPO
+    if args.lambda_hjb is None:  # HJBPPO: a v5 id takes its v4 task's value (the same robot)
+        if paper_task(args.env_id) not in PAPER_LAMBDA_HJB:  # HJBPPO
             fail(f"the paper has no lambda_HJB for {args.env_id}; pass --lambda-hjb (0 for plain PPO)")  # HJBPPO
-        args.lambda_hjb = PAPER_LAMBDA_HJB[args.env_id]  # HJBPPO
+        args.lambda_hjb = PAPER_LAMBDA_HJB[paper_task(args.env_id)]  # HJBPPO
     if args.critic_learning_rate is None:
         args.critic_learning_rate = args.learning_rate
     if not args.lambda_hjb >= 0:  # HJBPPO
@@ -151,10 +158,58 @@ def check_args(args):
     return args
 
 
-# ----------------------------------------------------------------------------- environment
-def make_env(env_id):
+def paper_task(env_id):
+    return env_id.replace("-v5", "-v4") if env_id.endswith("-v5") else env_id
+
+
+def check_machine(args):
+    """What the machine must offer (device, run directory, renderer, wandb), checked before anything is written."""
     try:
-        env = gym.make(env_id)
+        torch.zeros(1, device=args.device)
+    except Exception as e:  # an unknown device string, or a torch built without that backend
+        fail(f"--device {args.device} is not usable here ({str(e).splitlines()[0]}); use --device cpu")
+    parent = os.path.abspath(args.run_dir)
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not (os.path.isdir(parent) and os.access(parent, os.W_OK)):
+        fail(f"--run-dir {args.run_dir} cannot be created ({parent} is not a writable directory); pick another")
+    if args.track:
+        try:
+            import wandb  # noqa: F401
+        except ImportError:
+            fail("--track logs to Weights & Biases, which is not installed: pip install wandb")
+    if args.capture_video:
+        check_renderer(args.env_id)
+    _, name, version = gym.envs.registration.parse_env_id(args.env_id)
+    newer = [s.version for s in gym.envs.registry.values() if s.name == name and (s.version or 0) > (version or 0)]
+    if newer and paper_task(args.env_id) == args.env_id and not args.resume:  # replaces Gymnasium's warning
+        print(f"note: {args.env_id} is the paper's version; Gymnasium also has {name}-v{max(newer)} (README)")
+    return args
+
+
+def check_renderer(env_id):
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless MuJoCo; read when mujoco is first imported
+    try:
+        import moviepy  # noqa: F401  (RecordVideo writes MP4 through it)
+        env = make_env(env_id, render_mode="rgb_array")
+        env.reset(seed=0)
+        env.render()
+        env.close()
+    except Exception as e:
+        fail(f"--capture-video cannot render {env_id} ({type(e).__name__}: {str(e).splitlines()[0][:80]}); install "
+             f"moviepy and libegl1 (MUJOCO_GL=egl) or libosmesa6 (MUJOCO_GL=osmesa), see README")
+
+
+# ----------------------------------------------------------------------------- environment
+def make_env(env_id, **kwargs):
+    try:
+        import mujoco  # its compiler's notes on the v4 models' deprecated attributes are not the user's to act on
+
+        mujoco.set_mju_user_warning(lambda m: "deprecated" in m or print(f"MuJoCo warning: {m}", file=sys.stderr))
+    except ImportError:
+        pass
+    try:
+        env = gym.make(env_id, **kwargs)
     except gym.error.Error as e:
         fail(f"unknown environment {env_id!r} ({e}); pass a registered Gymnasium id, e.g. Reacher-v4")
     if not isinstance(env.action_space, gym.spaces.Box):
@@ -505,7 +560,15 @@ def open_run(args, envs, agent, optimizer, dt):
     else:
         run["dir"] = new_run_dir(args)
     with open(os.path.join(run["dir"], "config.json"), "w") as f:  # a resume may have extended --total-timesteps
-        json.dump({"args": vars(args), "dt": dt, "lambda_hjb": args.lambda_hjb, "versions": versions()}, f, indent=2)
+        json.dump({"args": vars(args), "dt": dt, "lambda_hjb": args.lambda_hjb, "env_version": args.env_id[-2:],
+                   "paper_task": paper_task(args.env_id), "versions": versions()}, f, indent=2)
+    run["wandb"] = None
+    if args.track:  # W&B gets the TensorBoard scalars under the same tags, against global_step
+        import wandb
+
+        run["wandb"] = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
+                                  name=os.path.basename(run["dir"]), dir=run["dir"])
+        run["wandb"].define_metric("*", step_metric="global_step")
     from torch.utils.tensorboard import SummaryWriter  # imported late: slow, and only training needs it
 
     run["writer"] = SummaryWriter(run["dir"])
@@ -547,8 +610,8 @@ def log_update(run, args, agent, optimizer, batch, episodes, losses, new_logprob
     for step, episodic_return, length in episodes:
         run["recent_returns"].append(episodic_return)
         run["episodes"].writerow((start_step + step, episodic_return, length))
-        run["writer"].add_scalar("charts/episodic_return", episodic_return, start_step + step)
-        run["writer"].add_scalar("charts/episodic_length", length, start_step + step)
+        add_scalars(run, {"charts/episodic_return": episodic_return, "charts/episodic_length": length},
+                    start_step + step)
     row = {"update": run["update"], "global_step": run["global_step"], "sps": f"{sps:.1f}",
            "rollout_s": f"{rollout_s:.3f}", "update_s": f"{update_s:.3f}",
            "episodic_return": float(np.mean(run["recent_returns"])) if run["recent_returns"] else float("nan"),
@@ -565,9 +628,7 @@ def log_update(run, args, agent, optimizer, batch, episodes, losses, new_logprob
             "mse_f_paper": "losses/hjb_loss_paper", "mse_f_consistent": "losses/hjb_loss_consistent",
             "policy_loss": "losses/policy_loss", "entropy": "losses/entropy", "approx_kl": "losses/approx_kl",
             "clipfrac": "losses/clipfrac", "explained_variance": "losses/explained_variance"}
-    for key, tag in tags.items():
-        run["writer"].add_scalar(tag, row[key], run["global_step"])
-    run["writer"].add_scalar("charts/SPS", sps, run["global_step"])
+    add_scalars(run, {"charts/SPS": sps, **{tag: row[key] for key, tag in tags.items()}}, run["global_step"])
     total = run["num_updates"] * len(batch["obs"])
     left = (total - run["global_step"]) / max(sps, 1e-9)
     print(f"update {run['update']}/{run['num_updates']} | step {run['global_step']}/{total} | {sps:.0f} SPS | "
@@ -582,9 +643,18 @@ def log_update(run, args, agent, optimizer, batch, episodes, losses, new_logprob
         checkpoint(run, args)
 
 
+def add_scalars(run, scalars, step):
+    for tag, value in scalars.items():
+        run["writer"].add_scalar(tag, value, step)
+    if run["wandb"]:
+        run["wandb"].log({**scalars, "global_step": step})
+
+
 def close_files(run):
     for f in (run["envs"], run["writer"], run["progress_file"], run["episodes_file"]):
         f.close()
+    if run["wandb"]:
+        run["wandb"].finish()
     signal.signal(signal.SIGINT, run["previous_handlers"][0])
     signal.signal(signal.SIGTERM, run["previous_handlers"][1])
 
@@ -601,8 +671,13 @@ def close_run(run, args, agent):
     if args.save_model:
         torch.save({"format": FORMAT, "args": vars(args), "agent": agent.state_dict()},
                    os.path.join(run["dir"], "model.pt"))
-    result = write_eval(run["dir"], evaluate(agent, args.env_id, args.eval_episodes, args.seed), args.seed)
-    run["writer"].add_scalar("eval/mean_return", result["mean"], run["global_step"])
+    videos = os.path.join(run["dir"], "videos") if args.capture_video else None
+    result = write_eval(run["dir"], evaluate(agent, args.env_id, args.eval_episodes, args.seed, videos), args.seed)
+    add_scalars(run, {"eval/mean_return": result["mean"]}, run["global_step"])
+    if run["wandb"] and videos:
+        import wandb
+
+        run["wandb"].log({"videos/eval": [wandb.Video(os.path.join(videos, f)) for f in sorted(os.listdir(videos))]})
     close_files(run)
     print(f"deterministic eval over {result['episodes']} episodes: {result['mean']:.2f} +- {result['std']:.2f}; "
           f"results in {run['dir']}")
@@ -694,14 +769,18 @@ def versions():
 
 
 # ----------------------------------------------------------------------------- evaluation
-def evaluate(agent, env_id, episodes, seed):
-    """Return per-episode returns of the deterministic controller u(x) = argmax_a pi(a|x) = mu(x)."""
-    env = make_env(env_id)
+def evaluate(agent, env_id, episodes, seed, video_dir=None):
+    """Return per-episode returns of the deterministic controller u(x) = argmax_a pi(a|x) = mu(x); with video_dir,
+    record every episode there (Gymnasium's RecordVideo, MuJoCo's offscreen renderer)."""
+    env = make_env(env_id, render_mode="rgb_array" if video_dir else None)
+    if video_dir:
+        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda _: True, name_prefix="eval",
+                                       disable_logger=True)
     low, high = env.action_space.low, env.action_space.high
     returns = []
-    obs, _ = env.reset(seed=seed)
     with torch.no_grad():
-        for _ in range(episodes):
+        for i in range(episodes):
+            obs, _ = env.reset(seed=seed if i == 0 else None)  # seeded once: the episodes differ
             done, total = False, 0.0
             while not done:
                 action = agent.mean(torch.as_tensor(obs, dtype=torch.float32)).numpy()
@@ -709,7 +788,6 @@ def evaluate(agent, env_id, episodes, seed):
                 total += float(reward)
                 done = terminated or truncated
             returns.append(total)
-            obs, _ = env.reset()
     env.close()
     return returns
 
@@ -722,7 +800,10 @@ def evaluate_saved(args):
     env.close()
     agent.load_state_dict(data["agent"])
     path = os.path.dirname(resolve_path(args.eval, "model.pt"))
-    result = write_eval(path, evaluate(agent, saved.env_id, args.eval_episodes, args.seed), args.seed)
+    if args.capture_video:
+        check_renderer(saved.env_id)
+    videos = os.path.join(path, "videos") if args.capture_video else None
+    result = write_eval(path, evaluate(agent, saved.env_id, args.eval_episodes, args.seed, videos), args.seed)
     print(f"eval {saved.env_id}: mean {result['mean']:.2f} std {result['std']:.2f} min {result['min']:.2f} "
           f"max {result['max']:.2f} over {result['episodes']} episodes (written to {path}/eval.json)")
     return result

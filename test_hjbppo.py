@@ -7,6 +7,7 @@ import json
 import math
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -420,6 +421,9 @@ BAD_INPUTS = [
     (["--num-steps", "0"], "--num-steps must be positive"),
     (["--total-timesteps", "-5"], "--total-timesteps"),
     (["--dt", "0"], "--dt must be positive"),
+    (["--device", "foo"], "--device foo is not usable here"),
+    pytest.param(["--device", "cuda"], "--device cuda is not usable here",
+                 marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this torch has CUDA: cuda is usable")),
 ]
 
 
@@ -432,6 +436,22 @@ def test_bad_input_one_line_error_exit_2_nothing_written(tmp_path, capsys, argv,
     errors = [line for line in err if line.startswith("hjbppo.py: error:")]
     assert len(errors) == 1 and message in errors[0], err
     assert not (tmp_path / "runs").exists()
+
+
+def test_bad_machine_one_line_error_exit_2_nothing_written(tmp_path, capsys, monkeypatch):
+    (tmp_path / "a_file").write_text("")
+    monkeypatch.setitem(sys.modules, "wandb", None)  # as if not installed: importing it raises ImportError
+    for argv, message in ((["--run-dir", str(tmp_path / "a_file" / "runs")], "cannot be created"),
+                          (["--track", "--run-dir", str(tmp_path / "runs")], "pip install wandb")):
+        with pytest.raises(SystemExit) as exc:
+            hjbppo.parse_args(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exc.value.code == 2 and len(err) == 1 and message in err[0], err
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), "--capture-video", "--run-dir",
+                           str(tmp_path / "runs")], capture_output=True, text=True, check=False,
+                          env={**os.environ, "MUJOCO_GL": "no-such-backend"})
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "MUJOCO_GL=egl" in proc.stderr, proc.stderr
+    assert sorted(os.listdir(tmp_path)) == ["a_file"]
 
 
 def test_bad_input_from_the_command_line_has_no_traceback(tmp_path):
@@ -676,3 +696,69 @@ def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
         torch.testing.assert_close(ours, theirs, rtol=0, atol=5e-7)
     np.testing.assert_allclose(fast_mean(agent)(rollout["obs"][:, 0]), agent.mean(torch.from_numpy(
         rollout["obs"][:, 0])).detach().numpy(), rtol=0, atol=1e-6)  # the numpy actor: rounding apart, the same
+
+
+# ----------------------------------------------------------------------------- videos, W&B, v5
+def test_capture_video_records_every_evaluation_episode(tmp_path):
+    import imageio
+
+    run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "128", "--eval-episodes", "2", "--capture-video"))
+    again = hjbppo.parse_args(["--eval", run_dir, "--eval-episodes", "1", "--capture-video"])
+    os.rename(os.path.join(run_dir, "videos"), os.path.join(run_dir, "videos_train"))
+    hjbppo.evaluate_saved(again)
+    frames_per_episode = gym.make("Reacher-v4").spec.max_episode_steps + 1  # the reset frame, then one per step
+    for folder, n in (("videos_train", 2), ("videos", 1)):
+        files = sorted(os.listdir(os.path.join(run_dir, folder)))
+        assert files == [f"eval-episode-{i}.mp4" for i in range(n)]
+        with imageio.get_reader(os.path.join(run_dir, folder, files[0]), "ffmpeg") as reader:
+            frames = [frame for frame in reader]  # iterated: list() would trust the reader's infinite length hint
+        assert len(frames) == frames_per_episode and frames[0].ndim == 3
+        assert len({f.tobytes() for f in frames}) > frames_per_episode // 2  # the arm moves
+
+
+def wandb_records(path):
+    """The protobuf records of a .wandb file, a LevelDB-style log: 32 KiB blocks of [crc32, length, type] chunks."""
+    from wandb.proto import wandb_internal_pb2
+
+    data, pos, part = Path(path).read_bytes(), 7, b""  # 7: the ":W&B" header, magic and version
+    assert data[:4] == b":W&B"
+    while pos + 7 <= len(data):
+        _, length, kind = struct.unpack("<IHB", data[pos:pos + 7])
+        if 32768 - pos % 32768 < 7 or (length, kind) == (0, 0):  # a block's padding
+            pos += 32768 - pos % 32768
+            continue
+        part, pos = part + data[pos + 7:pos + 7 + length], pos + 7 + length
+        if kind in (1, 4):  # a FULL record, or the LAST chunk of one
+            record = wandb_internal_pb2.Record()
+            record.ParseFromString(part)
+            part = b""
+            yield record
+
+
+def test_track_logs_config_and_every_scalar_to_wandb_offline(tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "256", "--track"))
+    (log,) = Path(run_dir, "wandb").glob("offline-run-*/run-*.wandb")
+    records = list(wandb_records(log))
+    config = {item.key: json.loads(item.value_json) for r in records if r.WhichOneof("record_type") == "run"
+              for item in r.run.config.update}
+    assert config["env_id"] == "Reacher-v4" and config["lambda_hjb"] == 1.0 and config["track"] is True
+    history = [{item.key: json.loads(item.value_json) for item in r.history.item} for r in records
+               if r.WhichOneof("record_type") == "history"]
+    updates = [h for h in history if "losses/hjb_loss" in h]
+    progress = read_csv(os.path.join(run_dir, "progress.csv"))
+    assert [h["global_step"] for h in updates] == [int(r["global_step"]) for r in progress]
+    for h, r in zip(updates, progress):
+        assert h["losses/hjb_loss"] == float(r["mse_f"]) and h["losses/value_loss"] == float(r["mse_u"])
+        assert h["losses/hjb_loss_consistent"] == float(r["mse_f_consistent"])
+    episodes = [h["charts/episodic_return"] for h in history if "charts/episodic_return" in h]
+    assert episodes == [float(e["episodic_return"]) for e in read_csv(os.path.join(run_dir, "episodes.csv"))]
+
+
+def test_v5_ids_take_the_v4_tasks_lambda_and_config_says_which(tmp_path):
+    for v4 in hjbppo.PAPER_LAMBDA_HJB:
+        assert hjbppo.parse_args(["--env-id", v4.replace("-v4", "-v5")]).lambda_hjb == hjbppo.PAPER_LAMBDA_HJB[v4]
+    run_dir = hjbppo.train(run_args(tmp_path, "--env-id", "Reacher-v5", "--total-timesteps", "128"))
+    config = json.loads(open_text(run_dir, "config.json"))
+    assert (config["env_version"], config["paper_task"], config["lambda_hjb"]) == ("v5", "Reacher-v4", 1.0)
