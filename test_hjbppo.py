@@ -744,8 +744,8 @@ def test_track_logs_config_and_every_scalar_to_wandb_offline(tmp_path, monkeypat
     config = {item.key: json.loads(item.value_json) for r in records if r.WhichOneof("record_type") == "run"
               for item in r.run.config.update}
     assert config["env_id"] == "Reacher-v4" and config["lambda_hjb"] == 1.0 and config["track"] is True
-    history = [{item.key: json.loads(item.value_json) for item in r.history.item} for r in records
-               if r.WhichOneof("record_type") == "history"]
+    history = [{item.key or "/".join(item.nested_key): json.loads(item.value_json) for item in r.history.item}
+               for r in records if r.WhichOneof("record_type") == "history"]
     updates = [h for h in history if "losses/hjb_loss" in h]
     progress = read_csv(os.path.join(run_dir, "progress.csv"))
     assert [h["global_step"] for h in updates] == [int(r["global_step"]) for r in progress]
