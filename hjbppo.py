@@ -1,21 +1,14 @@
-"""HJBPPO: PPO-Clipped whose critic is also a physics-informed neural network (PINN).
-
-Mukherjee & Liu, "Bridging Physics-Informed Neural Networks with Reinforcement Learning:
-Hamilton-Jacobi-Bellman Proximal Policy Optimization" (2023). Equation numbers below are the paper's.
-
-The only change to PPO is the critic loss (Algorithm 1, line 8):
-    J(phi) = 0.5 * MSE_u + lambda_HJB * MSE_f
-where MSE_f (eq. 6) is the mean squared residual of the HJB equation (eq. 3),
-    V(x_t) ln(gamma) + R_t + grad_x V(x_t) . (x_{t+1} - x_t) / dt,
-with grad_x V taken exactly by autograd. `--lambda-hjb 0` is plain PPO from the same code path.
-Every line that exists only because this is HJBPPO ends in "# HJBPPO": `grep -n "# HJBPPO" hjbppo.py`.
-
-Read in this order: the math (compute_gae, hjb_residual, clipped_surrogate_loss, ppo_hjb_loss), then
-`train` (Algorithm 1) and its three steps. The "run plumbing" section after it is bookkeeping.
+"""HJBPPO (Mukherjee & Liu, 2023): PPO-Clipped whose critic is also a physics-informed neural network (PINN).
+The only change to PPO is the critic loss (Algorithm 1, line 8), J(phi) = 0.5 MSE_u + lambda_HJB MSE_f, where MSE_f
+(eq. 6) is the mean squared HJB residual V(x_t) ln(gamma) + R_t + grad_x V(x_t) . (x_{t+1} - x_t) / dt, with grad_x V
+exact by autograd. `--lambda-hjb 0` is plain PPO. Equation numbers are the paper's. `grep -n "# HJBPPO" hjbppo.py`
+prints every line that PPO does not have. Read the math, then `train` (Algorithm 1); the plumbing after it is
+bookkeeping.
 """
 import argparse
 import csv
 import importlib.metadata
+import itertools
 import json
 import math
 import os
@@ -34,11 +27,9 @@ from torch import nn
 
 warnings.filterwarnings("ignore", r".*is out of date", DeprecationWarning)  # one short note instead: check_args
 
-# Paper, Table 2: lambda_HJB per MuJoCo v4 task.
 PAPER_LAMBDA_HJB = {"Ant-v4": 0.1, "HalfCheetah-v4": 0.1, "Humanoid-v4": 1e-4, "HumanoidStandup-v4": 1.0,  # HJBPPO
                     "InvertedPendulum-v4": 1e-4, "InvertedDoublePendulum-v4": 1e-3, "Reacher-v4": 1.0,  # HJBPPO
-                    "Swimmer-v4": 1e-4, "Hopper-v4": 0.1, "Walker2d-v4": 0.1}  # HJBPPO
-HJB_FORMS = ("paper", "consistent")  # HJBPPO
+                    "Swimmer-v4": 1e-4, "Hopper-v4": 0.1, "Walker2d-v4": 0.1}  # HJBPPO: Table 2
 FORMAT = "hjbppo-1"  # tag inside every checkpoint/model file, so a foreign file is recognised
 TIMING_COLUMNS = ("sps", "rollout_s", "update_s")
 LOSS_COLUMNS = ("mse_u", "mse_f", "mse_f_paper", "mse_f_consistent", "policy_loss")
@@ -47,8 +38,7 @@ PROGRESS_COLUMNS = ("update", "global_step", *TIMING_COLUMNS, "episodic_return",
 
 
 def fail(message, code=2):
-    """A one-line error that says what to change; no traceback."""
-    print(f"hjbppo.py: error: {message}", file=sys.stderr)
+    print(f"hjbppo.py: error: {message}", file=sys.stderr)  # one line that says what to change; no traceback
     raise SystemExit(code)
 
 
@@ -69,11 +59,8 @@ def parse_args(argv=None):
     a("--minibatch-size", type=int, default=64, help="Table 1: minibatch size")
     a("--gamma", type=float, default=0.99, help="Table 1: discount")
     a("--gae-lambda", type=float, default=0.95, help="Table 1: GAE parameter")
-    # HJB term (the paper's contribution)
-    a("--lambda-hjb", type=float, default=None,  # HJBPPO
-      help="Table 2 weight of MSE_f; None: the paper's value for --env-id")  # HJBPPO
-    a("--hjb-form", choices=HJB_FORMS, default="paper",  # HJBPPO
-      help="paper: eq. (6) as printed; consistent: gamma and R read per step, see README")  # HJBPPO
+    a("--lambda-hjb", type=float, default=None, help="Table 2 weight of MSE_f; None: the paper's")  # HJBPPO
+    a("--hjb-form", choices=("paper", "consistent"), default="paper", help="paper: eq. (6) as printed")  # HJBPPO
     a("--dt", type=float, default=None, help="env time step of eq. (6); None: env.unwrapped.dt")  # HJBPPO
     # PPO-Clipped as in Stable-Baselines3, which the paper modified
     a("--clip-coef", type=float, default=0.2, help="SB3 default: clip range epsilon")
@@ -85,55 +72,45 @@ def parse_args(argv=None):
     a("--anneal-lr", action="store_true", help="linear learning-rate decay to 0 (SB3 default: constant)")
     a("--norm-obs", action="store_true", help="running observation normalisation inside the networks")
     a("--norm-reward", action="store_true", help="scale rewards by the std of the discounted return")
-    # Running
     a("--torch-threads", type=int, default=1, help="small MLPs run fastest on one thread")
     a("--device", default="cpu", help="torch device of the networks (the envs run on the CPU)")
     a("--run-dir", default="runs", help="parent folder of the run directories")
     a("--exp-name", default="hjbppo", help="part of the default --run-name")
-    a("--run-name", default=None, help="run directory inside --run-dir (must not exist); "
-      "None: <env>__<exp-name>__<seed>__<unix time>")
+    a("--run-name", default=None, help="run directory in --run-dir; None: <env>__<exp-name>__<seed>__<unix time>")
     a("--save-model", action=argparse.BooleanOptionalAction, default=True, help="write model.pt at the end")
     a("--capture-video", action="store_true", help="record the evaluation episodes to <run>/videos/ as MP4")
     a("--track", action="store_true", help="log to Weights & Biases, as CleanRL does (pip install wandb)")
     a("--wandb-project-name", default="hjbppo", help="W&B project")
     a("--wandb-entity", default=None, help="W&B team or user; None: your default")
     a("--eval-episodes", type=int, default=10, help="deterministic episodes u(x) = mu(x) at the end / with --eval")
-    a("--checkpoint-every", type=int, default=50,
-      help="updates between checkpoints (0: only at the end and on interrupt)")
+    a("--checkpoint-every", type=int, default=50, help="updates between checkpoints (0: at the end and on signals)")
     a("--resume", default=None, metavar="RUN_DIR_OR_CHECKPOINT", help="continue a run in its own directory")
     a("--eval", default=None, metavar="RUN_DIR_OR_MODEL", help="evaluate a saved policy; no training")
     args = p.parse_args(argv)
-    unset = object()  # a namespace pre-filled with a sentinel keeps argparse from filling in defaults
-    typed = p.parse_args(argv, namespace=argparse.Namespace(**{k: unset for k in vars(args)}))
-    given = {k: v for k, v in vars(typed).items() if v is not unset}  # only the flags on the command line
-    if args.resume:
-        if args.eval:
-            fail("--resume and --eval exclude each other")
-        args = merge_resume_args(args.resume, given, vars(args))
-    if args.eval:
-        if not args.eval_episodes > 0:
-            fail(f"--eval-episodes must be positive, got {args.eval_episodes}")
-        return args
-    return check_machine(check_args(args))
-
-
-def merge_resume_args(path, given, defaults):
-    saved = load_file(path, need="checkpoint")["args"]
-    for k, v in given.items():
-        if k not in ("resume", "total_timesteps") and saved.get(k) != v:
-            fail(f"--{k.replace('_', '-')} {v} contradicts the resumed run's {saved.get(k)}; drop the flag")
-    saved.update(resume=resolve_path(path, "checkpoint.pt"), total_timesteps=given.get(
-        "total_timesteps", saved["total_timesteps"]))
-    return argparse.Namespace(**{**defaults, **saved})  # defaults: flags newer than the checkpoint
+    typed = p.parse_args(argv, namespace=argparse.Namespace(**dict.fromkeys(vars(args), p)))  # p as a sentinel:
+    given = {k: v for k, v in vars(typed).items() if v is not p}  # argparse fills no default in, so these were given
+    if args.resume and args.eval:
+        fail("--resume and --eval exclude each other")
+    if args.resume:  # the saved arguments; only --total-timesteps may change
+        ckpt = load_file(args.resume, need="checkpoint")
+        saved = ckpt["args"]
+        for k, v in given.items():
+            if k not in ("resume", "total_timesteps") and saved.get(k) != v:
+                fail(f"--{k.replace('_', '-')} {v} contradicts the resumed run's {saved.get(k)}; drop the flag")
+        args = argparse.Namespace(**{**vars(args), **saved, "resume": ckpt["file"],
+                                     "total_timesteps": given.get("total_timesteps", saved["total_timesteps"])})
+    if args.eval and not args.eval_episodes > 0:
+        fail(f"--eval-episodes must be positive, got {args.eval_episodes}")
+    return args if args.eval else check_machine(check_args(args))
 
 
 def check_args(args):
-    if args.lambda_hjb is None:  # HJBPPO: a v5 id takes its v4 task's value (the same robot)
-        if paper_task(args.env_id) not in PAPER_LAMBDA_HJB:  # HJBPPO
+    task = args.env_id[:-1] + "4" if args.env_id.endswith("-v5") else args.env_id  # HJBPPO: v5 is the same robot
+    if args.lambda_hjb is None:  # HJBPPO
+        if task not in PAPER_LAMBDA_HJB:  # HJBPPO
             fail(f"the paper has no lambda_HJB for {args.env_id}; pass --lambda-hjb (0 for plain PPO)")  # HJBPPO
-        args.lambda_hjb = PAPER_LAMBDA_HJB[paper_task(args.env_id)]  # HJBPPO
-    if args.critic_learning_rate is None:
-        args.critic_learning_rate = args.learning_rate
+        args.lambda_hjb = PAPER_LAMBDA_HJB[task]  # HJBPPO
+    args.critic_learning_rate = args.learning_rate if args.critic_learning_rate is None else args.critic_learning_rate
     if not args.lambda_hjb >= 0:  # HJBPPO
         fail(f"--lambda-hjb must be >= 0, got {args.lambda_hjb}")  # HJBPPO
     if not 0 < args.gamma <= 1:
@@ -158,10 +135,6 @@ def check_args(args):
     return args
 
 
-def paper_task(env_id):
-    return env_id.replace("-v5", "-v4") if env_id.endswith("-v5") else env_id
-
-
 def check_machine(args):
     """What the machine must offer (device, run directory, renderer, wandb), checked before anything is written."""
     try:
@@ -179,33 +152,23 @@ def check_machine(args):
         except ImportError:
             fail("--track logs to Weights & Biases, which is not installed: pip install wandb")
     if args.capture_video:
-        check_renderer(args.env_id)
-    _, name, version = gym.envs.registration.parse_env_id(args.env_id)
-    newer = [s.version for s in gym.envs.registry.values() if s.name == name and (s.version or 0) > (version or 0)]
-    if newer and paper_task(args.env_id) == args.env_id and not args.resume:  # replaces Gymnasium's warning
-        print(f"note: {args.env_id} is the paper's version; Gymnasium also has {name}-v{max(newer)} (README)")
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless MuJoCo; read when mujoco is first imported
+        try:
+            import moviepy  # noqa: F401  (RecordVideo writes MP4 through it)
+            env = make_env(args.env_id, render_mode="rgb_array")
+            env.reset(seed=0), env.render(), env.close()
+        except Exception as e:
+            fail(f"--capture-video cannot render {args.env_id} ({type(e).__name__}: {str(e).splitlines()[0][:80]}); "
+                 "install moviepy and libegl1 (MUJOCO_GL=egl) or libosmesa6 (MUJOCO_GL=osmesa), see README")
+    if args.env_id.endswith("-v4") and args.env_id[:-1] + "5" in gym.envs.registry and not args.resume:
+        print(f"note: {args.env_id} is the paper's version; Gymnasium also has {args.env_id[:-1]}5 (README)")
     return args
-
-
-def check_renderer(env_id):
-    os.environ.setdefault("MUJOCO_GL", "egl")  # headless MuJoCo; read when mujoco is first imported
-    try:
-        import moviepy  # noqa: F401  (RecordVideo writes MP4 through it)
-        env = make_env(env_id, render_mode="rgb_array")
-        env.reset(seed=0)
-        env.render()
-        env.close()
-    except Exception as e:
-        fail(f"--capture-video cannot render {env_id} ({type(e).__name__}: {str(e).splitlines()[0][:80]}); install "
-             f"moviepy and libegl1 (MUJOCO_GL=egl) or libosmesa6 (MUJOCO_GL=osmesa), see README")
 
 
 # ----------------------------------------------------------------------------- environment
 def make_env(env_id, **kwargs):
-    try:
-        import mujoco  # its compiler's notes on the v4 models' deprecated attributes are not the user's to act on
-
-        mujoco.set_mju_user_warning(lambda m: "deprecated" in m or print(f"MuJoCo warning: {m}", file=sys.stderr))
+    try:  # MuJoCo's notes on deprecated attributes of the v4 models are not the user's to act on
+        __import__("mujoco").set_mju_user_warning(lambda m: "deprecated" in m or print(m, file=sys.stderr))
     except ImportError:
         pass
     try:
@@ -230,19 +193,13 @@ def make_envs(args):
 
 
 def step_envs(envs, actions):
-    """Step, and return (obs to act on next, the real x_{t+1}, rewards, terminated, truncated, info).
-
-    Where an episode ended, the returned obs is already the next episode's reset obs; the transition's
-    x_{t+1} is the true final obs in info["final_obs"]. Feeding the reset obs to GAE or to eq. (6) would
-    invent a jump (x_{t+1} - x_t) / dt that the dynamics never made.
-    """
+    """Step; return (obs to act on next, the real x_{t+1}, rewards, terminated, truncated, info). Where an episode
+    ended, obs is the next episode's reset obs and x_{t+1} the final obs in info["final_obs"]: the reset obs in GAE
+    or eq. (6) would invent a jump (x_{t+1} - x_t) / dt that the dynamics never made."""
     obs, rewards, terminated, truncated, info = envs.step(actions)
-    next_obs = obs
-    done = terminated | truncated
-    if done.any():
-        next_obs = obs.copy()
-        for i in np.flatnonzero(done):
-            next_obs[i] = info["final_obs"][i]
+    next_obs = obs.copy() if (terminated | truncated).any() else obs
+    for i in np.flatnonzero(terminated | truncated):
+        next_obs[i] = info["final_obs"][i]
     return obs, next_obs, rewards, terminated, truncated, info
 
 
@@ -259,11 +216,8 @@ def mlp(n_in, n_out, head_gain):
 
 
 class Agent(nn.Module):
-    """Gaussian actor and tanh critic (C-infinity, Theorem 1), both fed the raw observation x.
-
-    With --norm-obs the normalisation is the first (frozen-per-update) layer of both networks, so V is a
-    function of the raw x and grad_x V in the HJB residual is the gradient with respect to x itself.
-    """
+    """Gaussian actor and tanh critic (C-infinity, Theorem 1), both fed the raw x: --norm-obs is their first
+    (frozen-per-update) layer, so grad_x V in the HJB residual is the gradient with respect to x itself."""
 
     def __init__(self, obs_dim, act_dim, norm_obs=False):
         super().__init__()
@@ -286,13 +240,9 @@ class Agent(nn.Module):
 
 
 def make_optimizer(agent, args):
-    """Speed trick; the plain equivalent is `torch.optim.Adam([{actor params, lr: alpha_1}, {critic params,
-    lr: alpha_2}], eps=1e-5)`, the two learning rates of Algorithm 1 (lines 7, 9).
-
-    Each group's parameters and gradients become views into one flat buffer, so the fused Adam step and the
-    gradient clipping handle 2 tensors instead of 13 (about 10% of an update's time on a CPU). The math is
-    unchanged; zero the gradients in place (set_to_none=False) to keep the views.
-    """
+    """Speed trick for `torch.optim.Adam([{actor params, lr: alpha_1}, {critic params, lr: alpha_2}], eps=1e-5)`
+    (Algorithm 1, lines 7, 9): each group's parameters and gradients become views into one flat buffer, so the fused
+    step and the clipping handle 2 tensors, not 13 (~10% of an update). Zero gradients with set_to_none=False."""
     groups = []
     for params, lr in (([*agent.actor_mean.parameters(), agent.actor_logstd], args.learning_rate),
                        (list(agent.critic.parameters()), args.critic_learning_rate)):
@@ -317,23 +267,19 @@ def numpy_policy_mean(agent):
 
     def mean(x):
         h = (x - shift) * scale
-        for i, (weight, bias) in enumerate(layers):
-            h = h @ weight + bias
-            h = np.tanh(h) if i < len(layers) - 1 else h
-        return h
+        for weight, bias in layers[:-1]:
+            h = np.tanh(h @ weight + bias)
+        return h @ layers[-1][0] + layers[-1][1]
 
     return mean
 
 
 def update_running_moments(mean, var, count, batch):
     """Merge a batch [B, ...] into running (mean, var, count) (Chan et al.'s parallel formula)."""
-    b = batch.double()
-    b_mean, b_var, n = b.mean(0), b.var(0, unbiased=False), b.shape[0]
-    total = count + n
-    delta = b_mean - mean.double()
-    new_mean = mean.double() + delta * n / total
-    new_var = (var.double() * count + b_var * n + delta**2 * count * n / total) / total
-    return new_mean.to(mean.dtype), new_var.to(var.dtype), total
+    b, n = batch.double(), batch.shape[0]
+    total, delta = count + n, b.mean(0) - mean.double()
+    new_var = (var.double() * count + b.var(0, unbiased=False) * n + delta**2 * count * n / total) / total
+    return (mean.double() + delta * n / total).to(mean.dtype), new_var.to(var.dtype), total
 
 
 # ----------------------------------------------------------------------------- the math
@@ -348,12 +294,9 @@ def gaussian_entropy(log_std):
 
 
 def compute_gae(rewards, values, next_values, terminations, truncations, gamma, gae_lambda):
-    """GAE on [T, N] tensors (Algorithm 1, line 4).
-
-    delta_t = R_t + gamma (1 - terminated_t) V(x_{t+1}) - V(x_t)
-    A_t     = delta_t + gamma lambda (1 - done_t) A_{t+1},   done = terminated or truncated
-    A truncated step bootstraps from V of its real final observation; no sum crosses an episode end.
-    """
+    """GAE on [T, N] tensors (Algorithm 1, line 4). A truncated step bootstraps from V of its real final obs, and no
+    sum crosses an episode end:  delta_t = R_t + gamma (1 - terminated_t) V(x_{t+1}) - V(x_t),
+                                 A_t = delta_t + gamma lambda (1 - done_t) A_{t+1},  done = terminated or truncated."""
     term = terminations.to(values.dtype)
     not_done = 1.0 - torch.maximum(term, truncations.to(values.dtype))
     delta = (rewards + gamma * (1.0 - term) * next_values - values).numpy()
@@ -367,16 +310,12 @@ def compute_gae(rewards, values, next_values, terminations, truncations, gamma, 
 
 
 def hjb_residual(critic, obs, next_obs, rewards, gamma, dt, create_graph=True):  # HJBPPO
-    """Eq. (6) inside the square, in both forms, from one critic pass and one exact grad_x V:
-
+    """Eq. (6) inside the square, in both forms, from one critic pass and one exact grad_x V; {"paper",
+    "consistent", "value": V(x)}. Both are -rho V + r + grad_x V . f with f = (x' - x)/dt: the paper form reads
+    rho = -ln(gamma) and r = R per second, the consistent one per step (rho = -ln(gamma)/dt, r = R/dt; README).
         paper:       V(x) ln(gamma)      + R      + grad_x V(x) . (x' - x) / dt     (eq. 6 as printed)
-        consistent:  V(x) ln(gamma) / dt + R / dt + grad_x V(x) . (x' - x) / dt     (README)
-
-    Both are a continuous-time HJB, -rho V + r + grad_x V . f = 0 with f = (x' - x)/dt; paper reads the
-    discount rate rho = -ln(gamma) and the reward rate r = R per second, consistent per step (rho = -ln(gamma)/dt,
-    r = R/dt), so its zero is the TD target's to first order. Returns {"paper", "consistent", "value": V(x)}.
-    create_graph=True keeps grad_x V differentiable in the critic's parameters (a double backward).
-    """
+        consistent:  V(x) ln(gamma) / dt + R / dt + grad_x V(x) . (x' - x) / dt
+    create_graph=True keeps grad_x V differentiable in the critic's parameters (a double backward)."""
     x = obs.detach().requires_grad_(True)  # HJBPPO
     value = critic(x).reshape(-1)
     (grad_v,) = torch.autograd.grad(value.sum(), x, create_graph=create_graph, retain_graph=True)  # HJBPPO
@@ -403,7 +342,7 @@ def ppo_hjb_loss(agent, mb, args, dt):
     # eq. (6): the residual; one critic pass gives V(x) to MSE_u too. With lambda_hjb = 0 it is only logged.
     hjb = hjb_residual(agent.value, mb["obs"], mb["next_obs"], mb["rewards"], args.gamma, dt,  # HJBPPO
                        create_graph=args.lambda_hjb > 0)  # HJBPPO
-    new_value = hjb["value"]
+    new_value = hjb["value"]  # V(x) of the same pass
     mse_u = (new_value - mb["returns"]).pow(2)  # eq. (8): MSE_u, with the lambda-return target (README)
     if args.clip_vloss:
         v_clipped = mb["values"] + (new_value - mb["values"]).clamp(-args.clip_coef, args.clip_coef)
@@ -416,8 +355,8 @@ def ppo_hjb_loss(agent, mb, args, dt):
         loss = loss + args.lambda_hjb * mse_f  # HJBPPO
     if args.ent_coef:  # a zero weight would still cost its backward
         loss = loss - args.ent_coef * gaussian_entropy(agent.actor_logstd)
-    parts = {"mse_u": mse_u, "mse_f": mse_f, **{f"mse_f_{form}": hjb[form].detach().pow(2).mean()  # HJBPPO
-                                                 for form in HJB_FORMS}, "policy_loss": pg_loss}
+    parts = {"mse_u": mse_u, "mse_f": mse_f, "mse_f_paper": hjb["paper"].detach().pow(2).mean(),  # HJBPPO: both forms
+             "mse_f_consistent": hjb["consistent"].detach().pow(2).mean(), "policy_loss": pg_loss}  # HJBPPO: logged
     return loss, {k: v.detach() for k, v in parts.items()}, new_logprob
 
 
@@ -427,15 +366,14 @@ def train(args):
     torch.set_num_threads(args.torch_threads)
     envs, dt = make_envs(args)  # validates env id, spaces and dt before anything is written
     T, N, act_dim = args.num_steps, args.num_envs, envs.single_action_space.shape[0]
-    random.seed(args.seed)  # a resumed run restores the RNG states in open_run
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    random.seed(args.seed), np.random.seed(args.seed), torch.manual_seed(args.seed)  # a resume restores them
     agent = Agent(envs.single_observation_space.shape[0], act_dim, args.norm_obs).to(args.device)
     optimizer = make_optimizer(agent, args)
     run = open_run(args, envs, agent, optimizer, dt)
     obs, _ = envs.reset(seed=args.seed + run["global_step"])  # a resumed run starts fresh episodes
     while run["update"] < run["num_updates"] and not run["stop"]:
-        set_learning_rate(optimizer, args, run)
+        for group, lr in zip(optimizer.param_groups, (args.learning_rate, args.critic_learning_rate)):
+            group["lr"] = (1.0 - run["update"] / run["num_updates"] if args.anneal_lr else 1.0) * lr
         t0 = time.time()
         # line 3: run pi_theta for T steps, a_t = mu(x_t) + sigma * eps_t
         eps = torch.randn((T, N, act_dim), device=args.device)
@@ -454,16 +392,12 @@ def train(args):
 
 
 def collect_rollout(envs, agent, obs, eps, stop=None):
-    """Algorithm 1, line 3: T steps of a_t ~ N(mu(x_t), sigma^2), drawn as mu(x_t) + sigma * eps_t (eps: [T, N, A]).
-
-    Returns the rollout (numpy [T, N, ...]: obs, next_obs = the real x_{t+1}, unclipped actions, rewards,
-    terminations, truncations), the obs to act on next, and (steps into the rollout, return, length) of every
-    finished episode. Stops early, with rollout None, once `stop` is truthy (a signal arrived).
-    """
+    """Algorithm 1, line 3: T steps of a_t = mu(x_t) + sigma * eps_t ~ N(mu(x_t), sigma^2), eps: [T, N, A]. Returns the
+    rollout (numpy [T, N, ...]; next_obs is the real x_{t+1}), the obs to act on next, and (steps into the rollout,
+    return, length) of each finished episode; the rollout is None if `stop` became truthy (a signal)."""
     T, N, act_dim = eps.shape
     noise = (agent.actor_logstd.exp() * eps).detach().cpu().numpy()
-    policy_mean = numpy_policy_mean(agent)
-    low, high = envs.single_action_space.low, envs.single_action_space.high
+    policy_mean, low, high = numpy_policy_mean(agent), envs.single_action_space.low, envs.single_action_space.high
     ro = {"obs": np.zeros((T, N, obs.shape[-1]), np.float32), "next_obs": np.zeros((T, N, obs.shape[-1]), np.float32),
           "actions": np.zeros((T, N, act_dim), np.float32), "rewards": np.zeros((T, N), np.float32),
           "terminations": np.zeros((T, N), bool), "truncations": np.zeros((T, N), bool)}
@@ -517,9 +451,8 @@ def update_networks(agent, optimizer, batch, perms, args, dt):
         agent.obs_mean, agent.obs_var, agent.obs_count = update_running_moments(
             agent.obs_mean, agent.obs_var, agent.obs_count, batch["obs"])
     means = {}
-    for keys in (("mse_u", "mse_f", "policy_loss"), ("mse_f_paper", "mse_f_consistent")):  # the first stack as in
-        stacked = torch.stack([torch.stack([m[k] for k in keys]) for m in losses])  # earlier logs, bit for bit
-        means.update(zip(keys, stacked.mean(0).tolist()))
+    for keys in (("mse_u", "mse_f", "policy_loss"), ("mse_f_paper", "mse_f_consistent")):  # first: as in earlier logs
+        means.update(zip(keys, torch.stack([torch.stack([m[k] for k in keys]) for m in losses]).mean(0).tolist()))
     return means, new_logprobs
 
 
@@ -534,52 +467,60 @@ def normalize_rewards(ro, run, gamma):
     return torch.from_numpy(ro["rewards"]) * torch.rsqrt(run["ret_moments"][1] + 1e-8)
 
 
-def set_learning_rate(optimizer, args, run):
-    frac = 1.0 - run["update"] / run["num_updates"] if args.anneal_lr else 1.0
-    for group, lr in zip(optimizer.param_groups, (args.learning_rate, args.critic_learning_rate)):
-        group["lr"] = frac * lr
-
-
 # ----------------------------------------------------------------------------- run plumbing (no math below)
 def open_run(args, envs, agent, optimizer, dt):
     """The run's directory, logs, counters and signal handlers; a resume restores them from its checkpoint."""
     run = {"update": 0, "global_step": 0, "num_updates": args.total_timesteps // (args.num_steps * args.num_envs),
            "recent_returns": deque(maxlen=50), "discounted": np.zeros(args.num_envs),  # --norm-reward's state
-           "ret_moments": (torch.zeros(()), torch.ones(()), torch.zeros((), dtype=torch.float64))}
+           "ret_moments": (torch.zeros(()), torch.ones(()), torch.zeros((), dtype=torch.float64)),
+           "envs": envs, "agent": agent, "optimizer": optimizer, "wandb": None, "stop": {}}
     if args.resume:
         ckpt = load_file(args.resume, need="checkpoint")
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])
-        run.update(ret_moments=ckpt["ret_moments"], update=ckpt["update"], global_step=ckpt["global_step"])
+        run.update({k: ckpt[k] for k in ("ret_moments", "update", "global_step")}, dir=os.path.dirname(args.resume))
         run["recent_returns"].extend(ckpt["recent_returns"])
-        set_rng_states(ckpt["rng"])
-        run["dir"] = os.path.dirname(args.resume)
-        drop_rows_after(os.path.join(run["dir"], "progress.csv"), "update", run["update"])
-        drop_rows_after(os.path.join(run["dir"], "episodes.csv"), "global_step", run["global_step"])
+        rng = ckpt["rng"]
+        random.setstate(rng["python"]), torch.set_rng_state(rng["torch"])
+        np.random.set_state((rng["numpy"][0], np.array(rng["numpy"][1], dtype=np.uint32), *rng["numpy"][2:]))
+        for name, column in (("progress", "update"), ("episodes", "global_step")):  # rows past the checkpoint: redone
+            path = os.path.join(run["dir"], name + ".csv")
+            with open(path, newline="") as f:
+                rows = list(csv.reader(f))
+            keep = [rows[0]] + [r for r in rows[1:] if int(r[rows[0].index(column)]) <= run[column]]
+            with open(path + ".tmp", "w", newline="") as f:
+                csv.writer(f).writerows(keep)
+            os.replace(path + ".tmp", path)
         print(f"resuming {run['dir']} at update {run['update']}, step {run['global_step']}")
-    else:
-        run["dir"] = new_run_dir(args)
+    else:  # a new directory, never an existing run's (a --run-name was checked free)
+        base = os.path.join(args.run_dir, args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__"
+                                                           f"{int(time.time())}")
+        candidates = itertools.chain([base], (f"{base}_{i}" for i in itertools.count(1)))
+        run["dir"] = next(d for d in candidates if not os.path.exists(d))
+        os.makedirs(run["dir"])
+    versions = {n: importlib.metadata.version(n) for n in ("torch", "gymnasium", "mujoco", "numpy")}
     with open(os.path.join(run["dir"], "config.json"), "w") as f:  # a resume may have extended --total-timesteps
         json.dump({"args": vars(args), "dt": dt, "lambda_hjb": args.lambda_hjb, "env_version": args.env_id[-2:],
-                   "paper_task": paper_task(args.env_id), "versions": versions()}, f, indent=2)
-    run["wandb"] = None
-    if args.track:  # W&B gets the TensorBoard scalars under the same tags, against global_step
+                   "versions": {"python": sys.version.split()[0], **versions}}, f, indent=2)
+    if args.track:  # as CleanRL: W&B mirrors the TensorBoard scalars (its files go to ./wandb)
         import wandb
-
         run["wandb"] = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
-                                  name=os.path.basename(run["dir"]), dir=run["dir"])
-        run["wandb"].define_metric("*", step_metric="global_step")
+                                  name=os.path.basename(run["dir"]), sync_tensorboard=True)
     from torch.utils.tensorboard import SummaryWriter  # imported late: slow, and only training needs it
-
     run["writer"] = SummaryWriter(run["dir"])
-    for name, header in (("progress", PROGRESS_COLUMNS), ("episodes", ("global_step", "episodic_return",
-                                                                        "episodic_length"))):
+    for name, header in (("progress", PROGRESS_COLUMNS),
+                         ("episodes", ("global_step", "episodic_return", "episodic_length"))):
         run[name + "_file"] = open(os.path.join(run["dir"], name + ".csv"), "a", newline="")
         run[name] = csv.writer(run[name + "_file"])
         if run[name + "_file"].tell() == 0:  # a new run (a resumed one appends)
             run[name].writerow(header)
-    run["envs"], run["agent"], run["optimizer"] = envs, agent, optimizer
-    run["stop"], run["previous_handlers"] = install_stop_handlers()
+
+    def handler(signum, frame):  # a first SIGINT/SIGTERM: finish this step, checkpoint, exit; a second: exit now
+        if run["stop"]:
+            raise SystemExit(128 + signum)
+        run["stop"]["signal"] = signum
+        print(f"\n{signal.Signals(signum).name}: stopping after this step (again to quit now)", file=sys.stderr)
+    run["previous_handlers"] = signal.signal(signal.SIGINT, handler), signal.signal(signal.SIGTERM, handler)
     run["start_time"], run["start_step"] = time.time(), run["global_step"]
     run["boundary"] = boundary_state(run)  # an interrupt mid-rollout checkpoints this, dropping the partial rollout
     return run
@@ -587,31 +528,33 @@ def open_run(args, envs, agent, optimizer, dt):
 
 def boundary_state(run):
     """All a checkpoint holds besides networks and optimizer (which change only in updates)."""
+    name, keys, pos, has_gauss, gauss = np.random.get_state()  # as plain lists: torch.load(weights_only=True)
     return {"update": run["update"], "global_step": run["global_step"], "ret_moments": run["ret_moments"],
-            "recent_returns": list(run["recent_returns"]), "rng": get_rng_states()}
+            "recent_returns": list(run["recent_returns"]), "rng": {"python": random.getstate(), "numpy": [
+                name, keys.tolist(), pos, has_gauss, gauss], "torch": torch.get_rng_state()}}
 
 
 def checkpoint(run, args):
-    save_atomic({"format": FORMAT, "args": vars(args), "agent": run["agent"].state_dict(),
-                 "optimizer": run["optimizer"].state_dict(), **run["boundary"]},
-                os.path.join(run["dir"], "checkpoint.pt"))
+    """Written to a temporary file, then renamed: an interrupted write leaves the previous checkpoint intact."""
+    path = os.path.join(run["dir"], "checkpoint.pt")
+    torch.save({"format": FORMAT, "args": vars(args), "agent": run["agent"].state_dict(),
+                "optimizer": run["optimizer"].state_dict(), **run["boundary"]}, path + ".tmp")
+    os.replace(path + ".tmp", path)
 
 
 def log_update(run, args, agent, optimizer, batch, episodes, losses, new_logprobs, rollout_s, update_s):
-    """One progress row, TensorBoard scalars and a console line per update, whatever lambda_hjb is (the paper
-    plots the HJB loss of PPO too); then the update's checkpoint."""
+    """One progress row, TensorBoard (and W&B) scalars and a console line per update, whatever lambda_hjb is (the
+    paper plots the HJB loss of PPO too); then the update's checkpoint."""
     start_step = run["global_step"]
-    run["update"] += 1
-    run["global_step"] += len(batch["obs"])
+    run["update"], run["global_step"] = run["update"] + 1, start_step + len(batch["obs"])
     logratio = new_logprobs - batch["logprobs"]  # at each minibatch's step, as CleanRL and SB3 report them
-    ratio = logratio.exp()
-    var_y = batch["returns"].var().item()
+    ratio, var_y = logratio.exp(), batch["returns"].var().item()
     sps = (run["global_step"] - run["start_step"]) / (time.time() - run["start_time"])
     for step, episodic_return, length in episodes:
         run["recent_returns"].append(episodic_return)
         run["episodes"].writerow((start_step + step, episodic_return, length))
-        add_scalars(run, {"charts/episodic_return": episodic_return, "charts/episodic_length": length},
-                    start_step + step)
+        run["writer"].add_scalar("charts/episodic_return", episodic_return, start_step + step)
+        run["writer"].add_scalar("charts/episodic_length", length, start_step + step)
     row = {"update": run["update"], "global_step": run["global_step"], "sps": f"{sps:.1f}",
            "rollout_s": f"{rollout_s:.3f}", "update_s": f"{update_s:.3f}",
            "episodic_return": float(np.mean(run["recent_returns"])) if run["recent_returns"] else float("nan"),
@@ -622,18 +565,17 @@ def log_update(run, args, agent, optimizer, batch, episodes, losses, new_logprob
            1 - (batch["returns"] - batch["values"]).var().item() / var_y,
            "learning_rate": optimizer.param_groups[0]["lr"]}
     run["progress"].writerow([row[k] for k in PROGRESS_COLUMNS])
-    run["progress_file"].flush()
-    run["episodes_file"].flush()
+    run["progress_file"].flush(), run["episodes_file"].flush()
     tags = {"learning_rate": "charts/learning_rate", "mse_u": "losses/value_loss", "mse_f": "losses/hjb_loss",
             "mse_f_paper": "losses/hjb_loss_paper", "mse_f_consistent": "losses/hjb_loss_consistent",
             "policy_loss": "losses/policy_loss", "entropy": "losses/entropy", "approx_kl": "losses/approx_kl",
             "clipfrac": "losses/clipfrac", "explained_variance": "losses/explained_variance"}
-    add_scalars(run, {"charts/SPS": sps, **{tag: row[key] for key, tag in tags.items()}}, run["global_step"])
+    for tag, value in {"charts/SPS": sps, **{tag: row[key] for key, tag in tags.items()}}.items():
+        run["writer"].add_scalar(tag, value, run["global_step"])
     total = run["num_updates"] * len(batch["obs"])
-    left = (total - run["global_step"]) / max(sps, 1e-9)
     print(f"update {run['update']}/{run['num_updates']} | step {run['global_step']}/{total} | {sps:.0f} SPS | "
-          f"return(50) {row['episodic_return']:.2f} | mse_u {row['mse_u']:.4g} | mse_f {row['mse_f']:.4g} | "
-          f"left {time.strftime('%H:%M:%S', time.gmtime(left))}", flush=True)
+          f"return(50) {row['episodic_return']:.2f} | mse_u {row['mse_u']:.4g} | mse_f {row['mse_f']:.4g} | left "
+          f"{time.strftime('%H:%M:%S', time.gmtime((total - run['global_step']) / max(sps, 1e-9)))}", flush=True)
     if not all(math.isfinite(losses[k]) for k in ("mse_u", "mse_f", "policy_loss")):
         close_files(run)
         fail(f"a loss became non-finite at update {run['update']} (mse_u {losses['mse_u']}, mse_f {losses['mse_f']}); "
@@ -643,17 +585,10 @@ def log_update(run, args, agent, optimizer, batch, episodes, losses, new_logprob
         checkpoint(run, args)
 
 
-def add_scalars(run, scalars, step):
-    for tag, value in scalars.items():
-        run["writer"].add_scalar(tag, value, step)
-    if run["wandb"]:
-        run["wandb"].log({**scalars, "global_step": step})
-
-
 def close_files(run):
     for f in (run["envs"], run["writer"], run["progress_file"], run["episodes_file"]):
         f.close()
-    if run["wandb"]:
+    if run["wandb"]:  # uploads (or, offline, closes) the mirrored scalars
         run["wandb"].finish()
     signal.signal(signal.SIGINT, run["previous_handlers"][0])
     signal.signal(signal.SIGTERM, run["previous_handlers"][1])
@@ -669,14 +604,12 @@ def close_run(run, args, agent):
               f"\nresume with: {resume}", file=sys.stderr)
         raise SystemExit(128 + run["stop"]["signal"])
     if args.save_model:
-        torch.save({"format": FORMAT, "args": vars(args), "agent": agent.state_dict()},
-                   os.path.join(run["dir"], "model.pt"))
+        torch.save({"format": FORMAT, "args": vars(args), "agent": agent.state_dict()}, run["dir"] + "/model.pt")
     videos = os.path.join(run["dir"], "videos") if args.capture_video else None
     result = write_eval(run["dir"], evaluate(agent, args.env_id, args.eval_episodes, args.seed, videos), args.seed)
-    add_scalars(run, {"eval/mean_return": result["mean"]}, run["global_step"])
+    run["writer"].add_scalar("eval/mean_return", result["mean"], run["global_step"])
     if run["wandb"] and videos:
         import wandb
-
         run["wandb"].log({"videos/eval": [wandb.Video(os.path.join(videos, f)) for f in sorted(os.listdir(videos))]})
     close_files(run)
     print(f"deterministic eval over {result['episodes']} episodes: {result['mean']:.2f} +- {result['std']:.2f}; "
@@ -684,30 +617,12 @@ def close_run(run, args, agent):
     return run["dir"]
 
 
-def install_stop_handlers():
-    """First SIGINT/SIGTERM: finish the current step, checkpoint, exit. A second one: exit at once."""
-    stop = {}
-
-    def handler(signum, frame):
-        if stop:
-            raise SystemExit(128 + signum)
-        stop["signal"] = signum
-        print(f"\n{signal.Signals(signum).name}: stopping after this step (again to quit now)", file=sys.stderr)
-
-    return stop, (signal.signal(signal.SIGINT, handler), signal.signal(signal.SIGTERM, handler))
-
-
-def resolve_path(path, filename):
-    return os.path.join(path, filename) if os.path.isdir(path) else path
-
-
 def load_file(path, need):
     """Load a checkpoint (need="checkpoint") or a model or checkpoint (need="model"); one-line error if not."""
     file = path
     if os.path.isdir(path):  # a run directory: its final model if there is one, else its checkpoint
-        file = os.path.join(path, "checkpoint.pt")
-        if need == "model" and os.path.exists(os.path.join(path, "model.pt")):
-            file = os.path.join(path, "model.pt")
+        file = os.path.join(path, "model.pt" if need == "model" and os.path.exists(os.path.join(
+            path, "model.pt")) else "checkpoint.pt")
     try:
         data = torch.load(file, map_location="cpu", weights_only=True)
     except Exception as e:  # any way a file can fail to load (missing, truncated, not a torch file) is one error
@@ -715,69 +630,17 @@ def load_file(path, need):
     if not isinstance(data, dict) or data.get("format") != FORMAT or (need == "checkpoint" and "optimizer" not in data):
         fail(f"{file} is not an hjbppo {need} file; pass a run directory or its checkpoint.pt"
              + ("" if need == "checkpoint" else " / model.pt"))
-    return data
-
-
-def drop_rows_after(path, column, limit):
-    """On resume: drop log rows written after the checkpoint (by a run killed without one); they are redone."""
-    if not os.path.exists(path):
-        return
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    i = rows[0].index(column)
-    with open(path + ".tmp", "w", newline="") as f:
-        csv.writer(f).writerows([rows[0]] + [r for r in rows[1:] if int(r[i]) <= limit])
-    os.replace(path + ".tmp", path)
-
-
-def save_atomic(obj, path):
-    """Write to a temporary file, then rename: an interrupted write never clobbers the previous file."""
-    torch.save(obj, path + ".tmp")
-    os.replace(path + ".tmp", path)
-
-
-def get_rng_states():
-    name, keys, pos, has_gauss, gauss = np.random.get_state()  # as plain lists: torch.load(weights_only=True)
-    return {"python": random.getstate(), "numpy": [name, keys.tolist(), pos, has_gauss, gauss],
-            "torch": torch.get_rng_state()}
-
-
-def set_rng_states(states):
-    random.setstate(states["python"])
-    name, keys, pos, has_gauss, gauss = states["numpy"]
-    np.random.set_state((name, np.array(keys, dtype=np.uint32), pos, has_gauss, gauss))
-    torch.set_rng_state(states["torch"])
-
-
-def new_run_dir(args):
-    if args.run_name is not None:  # a name the caller chose (checked free in check_args)
-        path = os.path.join(args.run_dir, args.run_name)
-        os.makedirs(path)
-        return path
-    base = os.path.join(args.run_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
-    path, i = base, 0
-    while os.path.exists(path):  # never write into an existing run
-        i += 1
-        path = f"{base}_{i}"
-    os.makedirs(path)
-    return path
-
-
-def versions():
-    names = ("torch", "gymnasium", "mujoco", "numpy")
-    return {"python": sys.version.split()[0], **{name: importlib.metadata.version(name) for name in names}}
+    return {**data, "file": file}
 
 
 # ----------------------------------------------------------------------------- evaluation
 def evaluate(agent, env_id, episodes, seed, video_dir=None):
-    """Return per-episode returns of the deterministic controller u(x) = argmax_a pi(a|x) = mu(x); with video_dir,
-    record every episode there (Gymnasium's RecordVideo, MuJoCo's offscreen renderer)."""
+    """Per-episode returns of the deterministic controller u(x) = argmax_a pi(a|x) = mu(x); with video_dir, every
+    episode is recorded there (Gymnasium's RecordVideo, MuJoCo's offscreen renderer)."""
     env = make_env(env_id, render_mode="rgb_array" if video_dir else None)
     if video_dir:
-        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda _: True, name_prefix="eval",
-                                       disable_logger=True)
-    low, high = env.action_space.low, env.action_space.high
-    returns = []
+        env = gym.wrappers.RecordVideo(env, video_dir, lambda _: True, name_prefix="eval", disable_logger=True)
+    low, high, returns = env.action_space.low, env.action_space.high, []
     with torch.no_grad():
         for i in range(episodes):
             obs, _ = env.reset(seed=seed if i == 0 else None)  # seeded once: the episodes differ
@@ -785,8 +648,7 @@ def evaluate(agent, env_id, episodes, seed, video_dir=None):
             while not done:
                 action = agent.mean(torch.as_tensor(obs, dtype=torch.float32)).numpy()
                 obs, reward, terminated, truncated, _ = env.step(np.clip(action, low, high))
-                total += float(reward)
-                done = terminated or truncated
+                total, done = total + float(reward), terminated or truncated
             returns.append(total)
     env.close()
     return returns
@@ -795,14 +657,13 @@ def evaluate(agent, env_id, episodes, seed, video_dir=None):
 def evaluate_saved(args):
     data = load_file(args.eval, need="model")
     saved = argparse.Namespace(**data["args"])
-    env = make_env(saved.env_id)
-    agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], saved.norm_obs)
-    env.close()
+    space = make_env(saved.env_id)
+    agent = Agent(space.observation_space.shape[0], space.action_space.shape[0], saved.norm_obs)
     agent.load_state_dict(data["agent"])
-    path = os.path.dirname(resolve_path(args.eval, "model.pt"))
+    path, videos = os.path.dirname(data["file"]), None
     if args.capture_video:
-        check_renderer(saved.env_id)
-    videos = os.path.join(path, "videos") if args.capture_video else None
+        check_machine(argparse.Namespace(**{**vars(args), "env_id": saved.env_id}))
+        videos = os.path.join(path, "videos")
     result = write_eval(path, evaluate(agent, saved.env_id, args.eval_episodes, args.seed, videos), args.seed)
     print(f"eval {saved.env_id}: mean {result['mean']:.2f} std {result['std']:.2f} min {result['min']:.2f} "
           f"max {result['max']:.2f} over {result['episodes']} episodes (written to {path}/eval.json)")

@@ -738,8 +738,9 @@ def wandb_records(path):
 def test_track_logs_config_and_every_scalar_to_wandb_offline(tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_SILENT", "true")
+    monkeypatch.chdir(tmp_path)  # W&B writes ./wandb
     run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "256", "--track"))
-    (log,) = Path(run_dir, "wandb").glob("offline-run-*/run-*.wandb")
+    (log,) = Path(tmp_path, "wandb").glob("offline-run-*/run-*.wandb")
     records = list(wandb_records(log))
     config = {item.key: json.loads(item.value_json) for r in records if r.WhichOneof("record_type") == "run"
               for item in r.run.config.update}
@@ -749,11 +750,13 @@ def test_track_logs_config_and_every_scalar_to_wandb_offline(tmp_path, monkeypat
     updates = [h for h in history if "losses/hjb_loss" in h]
     progress = read_csv(os.path.join(run_dir, "progress.csv"))
     assert [h["global_step"] for h in updates] == [int(r["global_step"]) for r in progress]
-    for h, r in zip(updates, progress):
-        assert h["losses/hjb_loss"] == float(r["mse_f"]) and h["losses/value_loss"] == float(r["mse_u"])
-        assert h["losses/hjb_loss_consistent"] == float(r["mse_f_consistent"])
+    for h, r in zip(updates, progress):  # through TensorBoard's event files: float32
+        for tag, column in (("losses/hjb_loss", "mse_f"), ("losses/value_loss", "mse_u"),
+                            ("losses/hjb_loss_consistent", "mse_f_consistent"), ("losses/approx_kl", "approx_kl")):
+            assert h[tag] == pytest.approx(float(r[column]), rel=1e-6), tag
     episodes = [h["charts/episodic_return"] for h in history if "charts/episodic_return" in h]
-    assert episodes == [float(e["episodic_return"]) for e in read_csv(os.path.join(run_dir, "episodes.csv"))]
+    assert episodes == pytest.approx([float(e["episodic_return"]) for e in read_csv(os.path.join(run_dir,
+                                                                                                 "episodes.csv"))])
 
 
 def test_v5_ids_take_the_v4_tasks_lambda_and_config_says_which(tmp_path):
@@ -761,4 +764,4 @@ def test_v5_ids_take_the_v4_tasks_lambda_and_config_says_which(tmp_path):
         assert hjbppo.parse_args(["--env-id", v4.replace("-v4", "-v5")]).lambda_hjb == hjbppo.PAPER_LAMBDA_HJB[v4]
     run_dir = hjbppo.train(run_args(tmp_path, "--env-id", "Reacher-v5", "--total-timesteps", "128"))
     config = json.loads(open_text(run_dir, "config.json"))
-    assert (config["env_version"], config["paper_task"], config["lambda_hjb"]) == ("v5", "Reacher-v4", 1.0)
+    assert (config["args"]["env_id"], config["env_version"], config["lambda_hjb"]) == ("Reacher-v5", "v5", 1.0)
