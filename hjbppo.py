@@ -637,7 +637,7 @@ def load_file(path, need):
 def evaluate(agent, env_id, episodes, seed, video_dir=None):
     """Per-episode returns of the deterministic controller u(x) = argmax_a pi(a|x) = mu(x); with video_dir, every
     episode is recorded there (Gymnasium's RecordVideo, MuJoCo's offscreen renderer)."""
-    env = make_env(env_id, render_mode="rgb_array" if video_dir else None)
+    env = make_env(env_id, **({"render_mode": "rgb_array"} if video_dir else {}))
     if video_dir:
         env = gym.wrappers.RecordVideo(env, video_dir, lambda _: True, name_prefix="eval", disable_logger=True)
     low, high, returns = env.action_space.low, env.action_space.high, []
