@@ -1,9 +1,9 @@
 """HJBPPO (Mukherjee & Liu, 2023): PPO-Clipped whose critic is also a physics-informed neural network (PINN).
 The only change to PPO is the critic loss (Algorithm 1, line 8), J(phi) = 0.5 MSE_u + lambda_HJB MSE_f, where MSE_f
 (eq. 6) is the mean squared HJB residual V(x_t) ln(gamma) + R_t + grad_x V(x_t) . (x_{t+1} - x_t) / dt, with grad_x V
-exact by autograd. `--lambda-hjb 0` is plain PPO. Equation numbers are the paper's. `grep -n "# HJBPPO" hjbppo.py`
-prints every line that PPO does not have. Read the math, then `train` (Algorithm 1); the plumbing after it is
-bookkeeping.
+exact by autograd. `--lambda-hjb 0` is plain PPO. Equation numbers are the paper's. Every line that PPO does not have
+ends in an HJBPPO tag (README: "The diff from PPO"). Read the math, then `train` (Algorithm 1); the plumbing after it
+is bookkeeping.
 """
 import argparse
 import csv
