@@ -197,8 +197,8 @@ def step_envs(envs, actions):
     ended, obs is the next episode's reset obs and x_{t+1} the final obs in info["final_obs"]: the reset obs in GAE
     or eq. (6) would invent a jump (x_{t+1} - x_t) / dt that the dynamics never made."""
     obs, rewards, terminated, truncated, info = envs.step(actions)
-    next_obs = obs.copy() if (terminated | truncated).any() else obs
-    for i in np.flatnonzero(terminated | truncated):
+    next_obs = obs.copy() if "episode" in info else obs  # "episode": RecordEpisodeStatistics saw an episode end
+    for i in np.flatnonzero(info["_episode"]) if "episode" in info else ():
         next_obs[i] = info["final_obs"][i]
     return obs, next_obs, rewards, terminated, truncated, info
 
@@ -407,7 +407,7 @@ def collect_rollout(envs, agent, obs, eps, stop=None):
         ro["actions"][t] = policy_mean(ro["obs"][t]) + noise[t]  # stored unclipped; env gets it clipped
         obs, ro["next_obs"][t], ro["rewards"][t], ro["terminations"][t], ro["truncations"][t], info = step_envs(
             envs, np.clip(ro["actions"][t], low, high))
-        for i in np.flatnonzero(info.get("_episode", ())):
+        for i in np.flatnonzero(info["_episode"]) if "episode" in info else ():
             episodes.append(((t + 1) * N, float(info["episode"]["r"][i]), int(info["episode"]["l"][i])))
         if stop:
             return None, obs, episodes
