@@ -124,7 +124,8 @@ def analyse(results, seeds):
                              "vs V*_paper": rel_err(v, refs["V*_paper"]), "V^pi vs V*_step": rel_err(
                                  v_pi, refs["V*_step"]), "MC relative SE (max)": float(np.max(se / np.abs(v_pi))),
                              "eval return": final})
-            curves.setdefault(variant, []).append((critic_value(agent, SLICE), monte_carlo_value(agent, SLICE, seed)[0]))
+            slice_values = critic_value(agent, SLICE), monte_carlo_value(agent, SLICE, seed)[0]
+            curves.setdefault(variant, []).append(slice_values)
         rows[variant] = per_seed
     best = {"u = -K_step x": controller_return(k_step), "u = -K_paper x": controller_return(k_paper)}
     return rows, curves, best

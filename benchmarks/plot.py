@@ -20,7 +20,8 @@ import numpy as np  # noqa: E402
 from rliable import library as rly  # noqa: E402
 from rliable import metrics  # noqa: E402
 
-from replicate import SB3_TASKS, TASKS, VARIANTS  # noqa: E402
+from replicate import SB3_TASKS, TASKS, VARIANTS, grid  # noqa: E402
+from replicate import parse_args as study_args  # noqa: E402
 
 STYLE = {"ppo": dict(color="tab:red", ls="--", label="PPO (lambda 0)"),
          "hjbppo": dict(color="tab:blue", ls="-", label="HJBPPO (eq. 6 as printed)"),
@@ -43,15 +44,17 @@ def read_csv(path):
 
 
 def load(results):
-    """{(task, variant): [run, ...]} of finished runs, and the list of missing (task, variant, seed)."""
-    runs, missing = {}, []
+    """{(task, variant): [run, ...]} of finished runs, and the study's runs that have not finished, in its order."""
+    runs, missing = {}, [run for run in grid(study_args([])) if not os.path.exists(
+        os.path.join(results, run[0], run[1], f"seed{run[2]}", "eval.json"))]
     for task in TASKS:
         for variant in VARIANTS:
             base = os.path.join(results, task, variant)
-            for seed in sorted(int(d[4:]) for d in os.listdir(base) if d.startswith("seed")) if os.path.isdir(base) else []:
+            seeds = sorted(int(d[4:]) for d in os.listdir(base) if d.startswith("seed")) if os.path.isdir(base) else []
+            for seed in seeds:
                 d = os.path.join(base, f"seed{seed}")
                 if not os.path.exists(os.path.join(d, "eval.json")):
-                    missing.append((task, variant, seed))
+                    missing += [] if (task, variant, seed) in missing else [(task, variant, seed)]
                     continue
                 with open(os.path.join(d, "eval.json")) as f:
                     ev = json.load(f)
@@ -83,7 +86,12 @@ def poi(x, y):
     return float(point["x"]), ci["x"].ravel()
 
 
+MIN_SEEDS = 3  # below this a bootstrap over seeds is degenerate (one seed: a zero-width CI)
+
+
 def verdict(lo, hi, n, anchor=False):
+    if n < MIN_SEEDS:
+        return f"too few seeds ({n}) for a verdict"
     if anchor:  # the SB3 row asks whether the two PPOs differ at all
         return "hjbppo's PPO higher" if lo > 0.5 else "SB3 higher" if hi < 0.5 else f"indistinguishable at {n} seeds"
     return "supported" if lo > 0.5 else "contradicted" if hi < 0.5 else f"inconclusive at {n} seeds"
@@ -132,7 +140,8 @@ def table(runs, missing):
            "## Probability of improvement and verdicts", "",
            "Rule: a claim is *supported* where the 95% CI of P(variant > baseline) on the claim's metric lies "
            "above 0.5, *contradicted* where it lies below 0.5, otherwise *inconclusive* at that many seeds. For the SB3 "
-           "anchor rows the same rule says which PPO scores higher, or that they are indistinguishable.", "",
+           "anchor rows the same rule says which PPO scores higher, or that they are indistinguishable. No verdict below "
+           f"{MIN_SEEDS} seeds per arm.", "",
            "| task | paper's claim | metric | comparison | P(X > Y) [95% CI] | verdict |", "|---|---|---|---|---|---|"]
     pairs = [(t, x, "ppo", *CLAIMS[t]) for t in TASKS for x in ("hjbppo", "hjbppo-consistent")]
     pairs += [(t, "ppo", "sb3-ppo", "hjbppo's PPO is SB3's PPO", m) for t in SB3_TASKS for m in ("final", "auc")]
@@ -163,7 +172,8 @@ def table(runs, missing):
             cells.append(f"{m[0]:.2f} [{ci[0][0]:.2f}, {ci[1][0]:.2f}]")
         out.append(f"| {variant} | {len(tasks)} | " + " | ".join(cells) + " |")
     if missing:
-        out += ["", "Unfinished or missing runs: " + ", ".join(f"{t}/{v}/seed{k}" for t, v, k in missing)]
+        names = ", ".join(f"{t}/{v}/seed{k}" for t, v, k in missing)
+        out += ["", f"Unfinished or missing runs ({len(missing)}): {names}"]
     return "\n".join(out) + "\n"
 
 
@@ -179,7 +189,8 @@ def main(argv=None):
     tasks = [t for t in TASKS if any((t, v) in runs for v in VARIANTS)]
     curves(runs, "episodic_return", tasks, os.path.join(figures, "rewards_grid.png"), "return (50-episode mean)")
     for task in tasks:
-        curves(runs, "episodic_return", [task], os.path.join(figures, f"rewards_{task}.png"), "return (50-episode mean)")
+        curves(runs, "episodic_return", [task], os.path.join(figures, f"rewards_{task}.png"),
+               "return (50-episode mean)")
     for form in ("paper", "consistent"):
         curves(runs, f"mse_f_{form}", tasks, os.path.join(figures, f"hjb_loss_{form}.png"), f"MSE_f ({form} form)",
                log=True, variants=VARIANTS[:3])

@@ -9,7 +9,8 @@ on --sb3-tasks, as an anchor for "--lambda-hjb 0 is the paper's PPO").
 
 Each run is its own process with one torch thread, writing results/<task>/<variant>/seed<k>/. Running the same
 command again continues: a run with eval.json is done and skipped, one with a checkpoint resumes (hjbppo
-checkpoints every --checkpoint-every updates, 10 by default), anything else starts over (an sb3-ppo run always does: it has no resume).
+checkpoints every --checkpoint-every updates, 10 by default), anything else starts over (an sb3-ppo run always
+does: it has no resume).
 A failed run is reported with its last line and the sweep goes on; the exit status is 1 if any run failed.
 """
 import argparse

@@ -121,6 +121,7 @@ def test_probability_of_improvement_and_verdicts():
     assert plot.verdict(0.6, 0.9, 5) == "supported" and plot.verdict(0.1, 0.4, 5) == "contradicted"
     assert plot.verdict(0.3, 0.8, 5) == "inconclusive at 5 seeds"
     assert plot.verdict(0.3, 0.8, 5, anchor=True) == "indistinguishable at 5 seeds"
+    assert plot.verdict(0.0, 0.0, 1) == "too few seeds (1) for a verdict"
 
 
 def test_plot_draws_a_partial_sweep_and_lists_what_is_missing(local_results, tmp_path):
@@ -137,5 +138,7 @@ def test_plot_draws_a_partial_sweep_and_lists_what_is_missing(local_results, tmp
                        "rewards_grid.png"]
     assert all((results / "figures" / f).stat().st_size > 10_000 for f in figures)
     summary = (results / "summary.md").read_text()
-    assert "Unfinished or missing runs: Reacher-v4/hjbppo/seed2" in summary
+    missing = next(line for line in summary.splitlines() if line.startswith("Unfinished or missing runs"))
+    assert "Reacher-v4/hjbppo/seed2" in missing and "HalfCheetah-v4/ppo/seed1" in missing  # unfinished; never run
+    assert "Reacher-v4/hjbppo/seed1," not in missing + ","
     assert "| Reacher-v4 | hjbppo | 1 |" in summary  # the unfinished seed does not count
