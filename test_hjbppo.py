@@ -698,6 +698,58 @@ def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
         rollout["obs"][:, 0])).detach().numpy(), rtol=0, atol=1e-6)  # the numpy actor: rounding apart, the same
 
 
+
+def test_four_training_iterations_equal_stable_baselines3_learn(tmp_path, monkeypatch):
+    """What one iteration cannot show: the state carried between iterations (Adam's moments, the episode running
+    on across rollouts, the env's seeding, the rollout-end bootstrap). hjbppo's whole train() loop, numpy actor
+    included, against SB3's learn() for 4 iterations of Reacher-v4 (smooth dynamics, so rounding stays small), fed
+    the same initial weights, noise and minibatch orders. Resetting Adam or the envs each iteration moves the
+    weights by > 0.1 and episode returns by > 1 here; the two programs agree to ~1e-6 and ~1e-4."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.distributions import DiagGaussianDistribution
+    from stable_baselines3.common.env_util import make_vec_env
+
+    seed, iterations = 3, 4
+    drawn = {"eps": [], "perms": []}
+    collect, update, make_optimizer = hjbppo.collect_rollout, hjbppo.update_networks, hjbppo.make_optimizer
+    monkeypatch.setattr(hjbppo, "collect_rollout", lambda envs, agent, obs, eps, stop=None: (
+        drawn["eps"].append(eps.clone()), collect(envs, agent, obs, eps, stop))[1])
+    monkeypatch.setattr(hjbppo, "update_networks", lambda agent, optimizer, batch, perms, args, dt: (
+        drawn["perms"].extend(perms), update(agent, optimizer, batch, perms, args, dt))[1])
+    monkeypatch.setattr(hjbppo, "make_optimizer", lambda agent, args: (
+        drawn.update(initial={k: v.clone() for k, v in agent.state_dict().items()}), make_optimizer(agent, args))[1])
+    run_dir = hjbppo.train(hjbppo.parse_args(["--env-id", "Reacher-v4", "--lambda-hjb", "0", "--seed", str(seed),
+                                              "--total-timesteps", str(2048 * iterations), "--eval-episodes", "1",
+                                              "--run-dir", str(tmp_path)]))
+    model = PPO("MlpPolicy", make_vec_env("Reacher-v4", n_envs=1, seed=seed, monitor_dir=str(tmp_path / "sb3")),
+                seed=seed, device="cpu")
+    policy = model.policy
+    pairs = [("actor_logstd", policy.log_std)] + [
+        (f"{name}.{2 * i}.{kind}", getattr(layer, kind)) for name, layers in (
+            ("actor_mean", [*policy.mlp_extractor.policy_net[::2], policy.action_net]),
+            ("critic", [*policy.mlp_extractor.value_net[::2], policy.value_net]))
+        for i, layer in enumerate(layers) for kind in ("weight", "bias")]
+    with torch.no_grad():
+        for key, theirs in pairs:
+            theirs.copy_(drawn["initial"][key])
+    rows, order = iter(torch.cat(drawn["eps"])[:, 0]), iter(drawn["perms"])
+    monkeypatch.setattr(DiagGaussianDistribution, "sample",
+                        lambda self: self.distribution.loc + next(rows) * self.distribution.scale)
+    monkeypatch.setattr(np.random, "permutation", lambda n: next(order).numpy())
+    model.learn(2048 * iterations)
+
+    ours = [float(r["episodic_return"]) for r in read_csv(os.path.join(run_dir, "episodes.csv"))]
+    with open(tmp_path / "sb3" / "0.monitor.csv") as f:
+        f.readline()  # the Monitor's JSON header
+        theirs = [float(r["r"]) for r in csv.DictReader(f)]
+    assert len(ours) == len(theirs) == 2048 * iterations // 50
+    np.testing.assert_allclose(ours, theirs, rtol=0, atol=2e-3)
+    final = torch.load(os.path.join(run_dir, "model.pt"), weights_only=True)["agent"]
+    for key, theirs in pairs:
+        assert (final[key] - drawn["initial"][key]).abs().max() > 1e-3, key
+        torch.testing.assert_close(final[key], theirs.detach(), rtol=0, atol=5e-5, msg=key)
+
+
 # ----------------------------------------------------------------------------- videos, W&B, v5
 def test_capture_video_records_every_evaluation_episode(tmp_path):
     import imageio
