@@ -699,6 +699,27 @@ def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
 
 
 
+def test_initial_networks_are_drawn_as_stable_baselines3_draws_them():
+    """The equivalence tests copy one program's initial weights into the other; this checks that each draws them
+    from the same distribution: orthogonal matrices (all singular values equal the gain, SB3's sqrt(2) / 0.01 / 1),
+    zero biases, log sigma = 0, layer shapes alike."""
+    from stable_baselines3 import PPO
+
+    policy = PPO("MlpPolicy", "HalfCheetah-v4", seed=0, device="cpu").policy
+    agent = hjbppo.Agent(17, 6)
+    for ours, theirs, head_gain in ((agent.actor_mean, [*policy.mlp_extractor.policy_net[::2], policy.action_net],
+                                     0.01), (agent.critic, [*policy.mlp_extractor.value_net[::2], policy.value_net],
+                                             1.0)):
+        for i, (layer, source) in enumerate(zip(ours[::2], theirs, strict=True)):
+            gain = head_gain if i == 2 else math.sqrt(2)
+            assert layer.weight.shape == source.weight.shape
+            for w in (layer.weight, source.weight):
+                torch.testing.assert_close(torch.linalg.svdvals(w.detach().double()),
+                                           torch.full((min(w.shape),), gain, dtype=torch.float64), rtol=1e-5, atol=0)
+            assert not layer.bias.any() and not source.bias.any()
+    assert not agent.actor_logstd.any() and not policy.log_std.any()
+
+
 def test_four_training_iterations_equal_stable_baselines3_learn(tmp_path, monkeypatch):
     """What one iteration cannot show: the state carried between iterations (Adam's moments, the episode running
     on across rollouts, the env's seeding, the rollout-end bootstrap). hjbppo's whole train() loop, numpy actor
