@@ -620,6 +620,12 @@ def test_eval_is_repeatable_and_rejects_bad_files(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- end to end against Stable-Baselines3
+def sb3_linears(policy):
+    """SB3's Linear layers, in the order of the Linear layers of hjbppo's actor_mean and critic."""
+    return {"actor_mean": [*policy.mlp_extractor.policy_net[::2], policy.action_net],
+            "critic": [*policy.mlp_extractor.value_net[::2], policy.value_net]}
+
+
 def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
     """--lambda-hjb 0 is SB3's PPO: one whole iteration (a 2048-step HalfCheetah rollout crossing two truncations,
     GAE, the 10-epoch update) of each, from the same weights, env seed, Gaussian noise and minibatch order."""
@@ -634,8 +640,8 @@ def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
     envs, dt = hjbppo.make_envs(args)
     agent = hjbppo.Agent(17, 6)
     with torch.no_grad():  # SB3's initial weights into hjbppo's agent
-        for ours, theirs in ((agent.actor_mean, [*policy.mlp_extractor.policy_net[::2], policy.action_net]),
-                             (agent.critic, [*policy.mlp_extractor.value_net[::2], policy.value_net])):
+        for ours, theirs in ((agent.actor_mean, sb3_linears(policy)["actor_mean"]),
+                             (agent.critic, sb3_linears(policy)["critic"])):
             for layer, source in zip(ours[::2], theirs, strict=True):
                 layer.weight.copy_(source.weight)
                 layer.bias.copy_(source.bias)
@@ -685,9 +691,8 @@ def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
                                ("advantages", "advantages", 1e-5), ("returns", "returns", 1e-5)):
         np.testing.assert_allclose(batch[ours].numpy(), sb3[theirs], rtol=0, atol=atol, err_msg=ours)
     pairs = [(agent.actor_logstd, policy.log_std, initial["actor_logstd"])]
-    for ours, theirs, name in ((agent.actor_mean, [*policy.mlp_extractor.policy_net[::2], policy.action_net],
-                                "actor_mean"), (agent.critic, [*policy.mlp_extractor.value_net[::2], policy.value_net],
-                                                "critic")):
+    for name, theirs in sb3_linears(policy).items():
+        ours = getattr(agent, name)
         for i, (layer, source) in enumerate(zip(ours[::2], theirs)):
             pairs += [(layer.weight, source.weight, initial[f"{name}.{2 * i}.weight"]),
                       (layer.bias, source.bias, initial[f"{name}.{2 * i}.bias"])]
@@ -707,9 +712,8 @@ def test_initial_networks_are_drawn_as_stable_baselines3_draws_them():
 
     policy = PPO("MlpPolicy", "HalfCheetah-v4", seed=0, device="cpu").policy
     agent = hjbppo.Agent(17, 6)
-    for ours, theirs, head_gain in ((agent.actor_mean, [*policy.mlp_extractor.policy_net[::2], policy.action_net],
-                                     0.01), (agent.critic, [*policy.mlp_extractor.value_net[::2], policy.value_net],
-                                             1.0)):
+    for name, theirs in sb3_linears(policy).items():
+        ours, head_gain = getattr(agent, name), {"actor_mean": 0.01, "critic": 1.0}[name]
         for i, (layer, source) in enumerate(zip(ours[::2], theirs, strict=True)):
             gain = head_gain if i == 2 else math.sqrt(2)
             assert layer.weight.shape == source.weight.shape
@@ -746,9 +750,7 @@ def test_four_training_iterations_equal_stable_baselines3_learn(tmp_path, monkey
                 seed=seed, device="cpu")
     policy = model.policy
     pairs = [("actor_logstd", policy.log_std)] + [
-        (f"{name}.{2 * i}.{kind}", getattr(layer, kind)) for name, layers in (
-            ("actor_mean", [*policy.mlp_extractor.policy_net[::2], policy.action_net]),
-            ("critic", [*policy.mlp_extractor.value_net[::2], policy.value_net]))
+        (f"{name}.{2 * i}.{kind}", getattr(layer, kind)) for name, layers in sb3_linears(policy).items()
         for i, layer in enumerate(layers) for kind in ("weight", "bias")]
     with torch.no_grad():
         for key, theirs in pairs:
