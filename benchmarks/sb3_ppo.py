@@ -3,7 +3,8 @@
     python benchmarks/sb3_ppo.py --env-id HalfCheetah-v4 --seed 1 --run-dir results/HalfCheetah-v4/sb3-ppo/seed1
 
 `PPO("MlpPolicy", make_vec_env(env_id, seed=seed), seed=seed)`, one torch thread. Writes config.json,
-progress.csv (hjbppo's columns that SB3 has: its train/ losses after each update), episodes.csv (from SB3's
+progress.csv (hjbppo's columns that SB3 has: its train/ losses after each update; SB3's approx_kl is the mean
+over the last epoch's minibatches, hjbppo's over all epochs', so SB3's reads higher), episodes.csv (from SB3's
 Monitor), model.zip and eval.json (the deterministic policy over 10 episodes, seeded as hjbppo's evaluation).
 A run has no resume: the sweep starts an unfinished one over.
 """
