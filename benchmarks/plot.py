@@ -89,12 +89,19 @@ def poi(x, y):
 MIN_SEEDS = 3  # below this a bootstrap over seeds is degenerate (one seed: a zero-width CI)
 
 
+PLANNED_SEEDS = len(study_args([]).seeds)  # the study's seeds; a firm verdict before all of them is interim
+
+
 def verdict(lo, hi, n, anchor=False):
     if n < MIN_SEEDS:
         return f"too few seeds ({n}) for a verdict"
     if anchor:  # the SB3 row asks whether the two PPOs differ at all
-        return "hjbppo's PPO higher" if lo > 0.5 else "SB3 higher" if hi < 0.5 else f"indistinguishable at {n} seeds"
-    return "supported" if lo > 0.5 else "contradicted" if hi < 0.5 else f"inconclusive at {n} seeds"
+        word = "hjbppo's PPO higher" if lo > 0.5 else "SB3 higher" if hi < 0.5 else None
+    else:
+        word = "supported" if lo > 0.5 else "contradicted" if hi < 0.5 else None
+    if word is None:
+        return f"{'indistinguishable' if anchor else 'inconclusive'} at {n} seeds"
+    return word if n >= PLANNED_SEEDS else f"{word} (interim: {n} of {PLANNED_SEEDS} seeds)"
 
 
 def curves(runs, key, tasks, path, ylabel, log=False, variants=VARIANTS):
@@ -141,7 +148,9 @@ def table(runs, missing):
            "Rule: a claim is *supported* where the 95% CI of P(variant > baseline) on the claim's metric lies "
            "above 0.5, *contradicted* where it lies below 0.5, otherwise *inconclusive* at that many seeds. For the SB3 "
            "anchor rows the same rule says which PPO scores higher, or that they are indistinguishable. No verdict below "
-           f"{MIN_SEEDS} seeds per arm.", "",
+           f"{MIN_SEEDS} seeds per arm, and one below the study's {PLANNED_SEEDS} is interim: with 3 seeds per arm, all "
+           "three of one arm below all three of the other happens by chance 1 time in 20 where the arms do not differ "
+           "(and again 1 in 20 the other way round), and gives a zero-width CI.", "",
            "| task | paper's claim | metric | comparison | P(X > Y) [95% CI] | verdict |", "|---|---|---|---|---|---|"]
     pairs = [(t, x, "ppo", *CLAIMS[t]) for t in TASKS for x in ("hjbppo", "hjbppo-consistent")]
     pairs += [(t, "ppo", "sb3-ppo", "hjbppo's PPO is SB3's PPO", m) for t in SB3_TASKS for m in ("final", "auc")]

@@ -122,6 +122,9 @@ def test_probability_of_improvement_and_verdicts():
     assert plot.verdict(0.3, 0.8, 5) == "inconclusive at 5 seeds"
     assert plot.verdict(0.3, 0.8, 5, anchor=True) == "indistinguishable at 5 seeds"
     assert plot.verdict(0.0, 0.0, 1) == "too few seeds (1) for a verdict"
+    assert plot.verdict(0.0, 0.4, 3) == "contradicted (interim: 3 of 5 seeds)"
+    assert plot.verdict(0.6, 1.0, 4, anchor=True) == "hjbppo's PPO higher (interim: 4 of 5 seeds)"
+    assert plot.verdict(0.3, 0.8, 3) == "inconclusive at 3 seeds"
 
 
 def test_plot_draws_a_partial_sweep_and_lists_what_is_missing(local_results, tmp_path):
