@@ -640,9 +640,8 @@ def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
     envs, dt = hjbppo.make_envs(args)
     agent = hjbppo.Agent(17, 6)
     with torch.no_grad():  # SB3's initial weights into hjbppo's agent
-        for ours, theirs in ((agent.actor_mean, sb3_linears(policy)["actor_mean"]),
-                             (agent.critic, sb3_linears(policy)["critic"])):
-            for layer, source in zip(ours[::2], theirs, strict=True):
+        for name, theirs in sb3_linears(policy).items():
+            for layer, source in zip(getattr(agent, name)[::2], theirs, strict=True):
                 layer.weight.copy_(source.weight)
                 layer.bias.copy_(source.bias)
         agent.actor_logstd.copy_(policy.log_std)
@@ -701,7 +700,6 @@ def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
         torch.testing.assert_close(ours, theirs, rtol=0, atol=5e-7)
     np.testing.assert_allclose(fast_mean(agent)(rollout["obs"][:, 0]), agent.mean(torch.from_numpy(
         rollout["obs"][:, 0])).detach().numpy(), rtol=0, atol=1e-6)  # the numpy actor: rounding apart, the same
-
 
 
 def test_initial_networks_are_drawn_as_stable_baselines3_draws_them():

@@ -87,8 +87,6 @@ def poi(x, y):
 
 
 MIN_SEEDS = 3  # below this a bootstrap over seeds is degenerate (one seed: a zero-width CI)
-
-
 PLANNED_SEEDS = len(study_args([]).seeds)  # the study's seeds; a firm verdict before all of them is interim
 
 
