@@ -11,6 +11,7 @@ import argparse
 import csv
 import json
 import os
+import warnings
 
 import matplotlib
 
@@ -22,6 +23,9 @@ from rliable import metrics  # noqa: E402
 
 from replicate import SB3_TASKS, TASKS, VARIANTS, grid  # noqa: E402
 from replicate import parse_args as study_args  # noqa: E402
+
+# rliable 1.2 hands arch the RandomState it is given, which arch 7 deprecates; the draws are the same
+warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
 
 STYLE = {"ppo": dict(color="tab:red", ls="--", label="PPO (lambda 0)"),
          "hjbppo": dict(color="tab:blue", ls="-", label="HJBPPO (eq. 6 as printed)"),

@@ -15,6 +15,7 @@ import pytest
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import plot  # noqa: E402
+import reacher_dip  # noqa: E402
 
 TINY = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--seeds", "1", "--total-timesteps", "2048"]
 TIMING = {"sps", "rollout_s", "update_s"}
@@ -125,6 +126,14 @@ def test_probability_of_improvement_and_verdicts():
     assert plot.verdict(0.0, 0.4, 3) == "contradicted (interim: 3 of 5 seeds)"
     assert plot.verdict(0.6, 1.0, 4, anchor=True) == "hjbppo's PPO higher (interim: 4 of 5 seeds)"
     assert plot.verdict(0.3, 0.8, 3) == "inconclusive at 3 seeds"
+
+
+def test_reacher_dip_curve_and_drawdown_by_hand():
+    # episodes ending at steps 50, 2048 (update 1), 2049, 4000 (update 2) and 4097 (update 3)
+    curve = reacher_dip.update_curve([50, 2048, 2049, 4000, 4097], np.array([-60.0, -40, -70, -50, -30]), updates=3)
+    assert curve.tolist() == [-50.0, -60.0, -30.0]
+    assert reacher_dip.drawdown(np.array([-60.0, -50, -65, -55, -40, -48])) == 15.0  # from -50 down to -65
+    assert reacher_dip.drawdown(np.array([-60.0, -50, -40])) == 0.0
 
 
 def test_plot_draws_a_partial_sweep_and_lists_what_is_missing(local_results, tmp_path):
