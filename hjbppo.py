@@ -506,8 +506,8 @@ def open_run(args, envs, agent, optimizer, dt):
         import wandb
         run["wandb"] = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
                                   name=os.path.basename(run["dir"]), sync_tensorboard=True)
-    from torch.utils.tensorboard import SummaryWriter  # imported late: slow, and only training needs it
-    run["writer"] = SummaryWriter(run["dir"])
+    from torch.utils.tensorboard import SummaryWriter  # late: slow to import; purge_step hides redone steps
+    run["writer"] = SummaryWriter(run["dir"], purge_step=run["global_step"] + 1 if args.resume else None)
     for name, header in (("progress", PROGRESS_COLUMNS),
                          ("episodes", ("global_step", "episodic_return", "episodic_length"))):
         run[name + "_file"] = open(os.path.join(run["dir"], name + ".csv"), "a", newline="")

@@ -562,6 +562,13 @@ def test_resume_after_a_kill_without_checkpoint_redoes_the_lost_updates_once(tmp
     assert [int(r["update"]) for r in again] == [1, 2, 3, 4]
     assert again == full
     assert read_csv(os.path.join(run_dir, "episodes.csv")) == full_episodes
+    # TensorBoard, reading all three event files, shows each update and episode once, as the CSVs do
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    events = EventAccumulator(run_dir)
+    events.Reload()
+    assert [e.step for e in events.Scalars("losses/value_loss")] == [int(r["global_step"]) for r in full]
+    assert [e.value for e in events.Scalars("losses/value_loss")] == pytest.approx([float(r["mse_u"]) for r in full])
+    assert [e.step for e in events.Scalars("charts/episodic_return")] == [int(e["global_step"]) for e in full_episodes]
 
 
 def test_resume_is_deterministic_and_checks_flags(tmp_path, capsys):
