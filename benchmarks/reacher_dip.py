@@ -58,7 +58,7 @@ def main(results):
         if v != "ppo":
             _, p = stats.fisher_exact([[dips, n - dips], [ppo_dips, n - ppo_dips]])
             point, (lo, hi) = poi(x[v][:, None], x["ppo"][:, None])
-            line += f" | vs ppo: Fisher p = {p:.3f}, P(drawdown > ppo's) = {point:.2f} [{lo:.2f}, {hi:.2f}]"
+            line += f" | vs ppo: Fisher p = {p:.2g}, P(drawdown > ppo's) = {point:.2f} [{lo:.2f}, {hi:.2f}]"
         print(line)
         print(f"           drawdowns {', '.join(f'{d:.1f}' for d in x[v])}")
 
