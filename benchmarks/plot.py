@@ -11,7 +11,6 @@ import argparse
 import csv
 import json
 import os
-import warnings
 
 import matplotlib
 
@@ -23,9 +22,6 @@ from rliable import metrics  # noqa: E402
 
 from replicate import SB3_TASKS, TASKS, VARIANTS, grid  # noqa: E402
 from replicate import parse_args as study_args  # noqa: E402
-
-# rliable 1.2 hands arch the RandomState it is given, which arch 7 deprecates; the draws are the same
-warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
 
 STYLE = {"ppo": dict(color="tab:red", ls="--", label="PPO (lambda 0)"),
          "hjbppo": dict(color="tab:blue", ls="-", label="HJBPPO (eq. 6 as printed)"),
@@ -77,17 +73,18 @@ def scores(run):
             "init": float(curve[0]), "eval": run["eval"]}
 
 
-def interval(matrix, func):
-    point, ci = rly.get_interval_estimates({"x": matrix}, func, reps=REPS, confidence_interval_size=CI,
-                                           random_state=np.random.RandomState(0))
+def bootstrap(scores, func):
+    """rliable's point estimate and 95% stratified-bootstrap CI. rliable 1.2 resamples with NumPy's global
+    generator whatever random_state it is given, so that generator is seeded here: the same data, the same CI."""
+    np.random.seed(0)
+    point, ci = rly.get_interval_estimates({"x": scores}, func, reps=REPS, confidence_interval_size=CI)
     return point["x"], ci["x"]
 
 
 def poi(x, y):
     """P(X > Y) per rliable (Mann-Whitney over seeds) with its stratified-bootstrap CI; x, y: [seeds, tasks]."""
-    point, ci = rly.get_interval_estimates({"x": (x, y)}, metrics.probability_of_improvement, reps=REPS,
-                                           confidence_interval_size=CI, random_state=np.random.RandomState(0))
-    return float(point["x"]), ci["x"].ravel()
+    point, ci = bootstrap((x, y), metrics.probability_of_improvement)
+    return float(point), ci.ravel()
 
 
 MIN_SEEDS = 3  # below this a bootstrap over seeds is degenerate (one seed: a zero-width CI)
@@ -120,7 +117,7 @@ def curves(runs, key, tasks, path, ylabel, log=False, variants=VARIANTS):
             n = min(len(r["progress"][key]) for r in group)
             y = np.stack([r["progress"][key][:n] for r in group])[:, None, :]  # [seeds, 1 task, points]
             steps = group[0]["progress"]["global_step"][:n]
-            mean, ci = interval(y, lambda s: np.nanmean(s, axis=(0, 1)))
+            mean, ci = bootstrap(y, lambda s: np.nanmean(s, axis=(0, 1)))
             ax.plot(steps, mean, **{**STYLE[variant], "label": f"{STYLE[variant]['label']} (n={len(group)})"})
             ax.fill_between(steps, ci[0], ci[1], color=STYLE[variant]["color"], alpha=0.2, lw=0)
         ax.set(title=task, xlabel="environment steps", ylabel=ylabel, yscale="log" if log else "linear")
@@ -140,7 +137,7 @@ def table(runs, missing):
                                                                       VARIANTS.index(kv[0][1]))):
         cells = []
         for metric in ("final", "auc", "eval"):
-            m, ci = interval(np.array([[g[metric]] for g in group]), lambda x: np.array([np.mean(x)]))
+            m, ci = bootstrap(np.array([[g[metric]] for g in group]), lambda x: np.array([np.mean(x)]))
             cells.append(f"{m[0]:.1f} [{ci[0][0]:.1f}, {ci[1][0]:.1f}]")
         lines.append(f"| {task} | {variant} | {len(group)} | " + " | ".join(cells) + " |")
     out = ["## Results per task and variant", "",
@@ -179,7 +176,7 @@ def table(runs, missing):
                 init = np.mean([g["init"] for v in VARIANTS[:3] for g in s.get((t, v), [])])
                 ppo_final = np.mean([g["final"] for g in s[t, "ppo"]])
                 cols.append([(g[metric] - init) / (ppo_final - init) for g in s[t, variant][:n]])
-            m, ci = interval(np.array(cols).T, lambda x: np.array([metrics.aggregate_iqm(x)]))
+            m, ci = bootstrap(np.array(cols).T, lambda x: np.array([metrics.aggregate_iqm(x)]))
             cells.append(f"{m[0]:.2f} [{ci[0][0]:.2f}, {ci[1][0]:.2f}]")
         out.append(f"| {variant} | {len(tasks)} | " + " | ".join(cells) + " |")
     if missing:

@@ -128,6 +128,16 @@ def test_probability_of_improvement_and_verdicts():
     assert plot.verdict(0.3, 0.8, 3) == "inconclusive at 3 seeds"
 
 
+def test_bootstrap_cis_do_not_depend_on_numpys_global_state():
+    x, y = np.random.default_rng(1).normal(size=(2, 10, 1))
+    np.random.seed(123)
+    first = plot.poi(x + 0.5, y), plot.bootstrap(x, lambda s: np.array([np.mean(s)]))
+    np.random.seed(456)
+    again = plot.poi(x + 0.5, y), plot.bootstrap(x, lambda s: np.array([np.mean(s)]))
+    assert np.array_equal(first[0][1], again[0][1]) and np.array_equal(first[1][1], again[1][1])
+    assert first[1][1][0, 0] < np.mean(x) < first[1][1][1, 0]
+
+
 def test_reacher_dip_curve_and_drawdown_by_hand():
     # episodes ending at steps 50, 2048 (update 1), 2049, 4000 (update 2) and 4097 (update 3)
     curve = reacher_dip.update_curve([50, 2048, 2049, 4000, 4097], np.array([-60.0, -40, -70, -50, -30]), updates=3)
