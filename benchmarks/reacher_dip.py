@@ -42,6 +42,8 @@ def main(results):
     base = os.path.join(results, "Reacher-v4")
     falls = {}
     for variant in VARIANTS:
+        if not os.path.isdir(os.path.join(base, variant)):
+            sys.exit(f"reacher_dip.py: no {variant} runs in {base}; run the sweep in this script's docstring first")
         seeds = sorted(int(d[4:]) for d in os.listdir(os.path.join(base, variant)) if d.startswith("seed"))
         for seed in seeds:
             ep = read_csv(os.path.join(base, variant, f"seed{seed}", "episodes.csv"))
