@@ -21,7 +21,7 @@ import numpy as np
 from scipy import stats
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from plot import poi, read_csv  # noqa: E402
+from plot import load, poi  # noqa: E402
 
 N_STEPS, UPDATES, DIP = 2048, 40, 5.0
 VARIANTS = ("ppo", "hjbppo", "sb3-ppo")
@@ -39,17 +39,12 @@ def drawdown(curve):
 
 
 def main(results):
-    base = os.path.join(results, "Reacher-v4")
-    falls = {}
-    for variant in VARIANTS:
-        if not os.path.isdir(os.path.join(base, variant)):
-            sys.exit(f"reacher_dip.py: no {variant} runs in {base}; run the sweep in this script's docstring first")
-        seeds = sorted(int(d[4:]) for d in os.listdir(os.path.join(base, variant)) if d.startswith("seed"))
-        for seed in seeds:
-            ep = read_csv(os.path.join(base, variant, f"seed{seed}", "episodes.csv"))
-            falls.setdefault(variant, {})[seed] = drawdown(update_curve(ep["global_step"], ep["episodic_return"]))
-    if len({tuple(sorted(f)) for f in falls.values()}) > 1:
-        sys.exit(f"reacher_dip.py: the variants have different seeds in {base}; finish the sweep first")
+    runs, _ = load(results)  # finished runs only (eval.json written)
+    falls = {v: {r["seed"]: drawdown(update_curve(r["episodes"]["global_step"], r["episodes"]["episodic_return"]))
+                 for r in runs.get(("Reacher-v4", v), [])} for v in VARIANTS}
+    if not all(falls.values()) or len({tuple(sorted(f)) for f in falls.values()}) > 1:
+        sys.exit(f"reacher_dip.py: {results} lacks finished runs of {', '.join(VARIANTS)} at the same seeds; "
+                 "run the sweep in this script's docstring first")
     seeds = sorted(falls["ppo"])
     x = {v: np.array([falls[v][s] for s in seeds]) for v in VARIANTS}
     n, ppo_dips = len(seeds), int((x["ppo"] > DIP).sum())
