@@ -2,12 +2,14 @@
 The only change to PPO is the critic loss (Algorithm 1, line 8), J(phi) = 0.5 MSE_u + lambda_HJB MSE_f, where MSE_f
 (eq. 6) is the mean squared HJB residual V(x_t) ln(gamma) + R_t + grad_x V(x_t) . (x_{t+1} - x_t) / dt, with grad_x V
 exact by autograd. `--lambda-hjb 0` is plain PPO. Equation numbers are the paper's. Every line that PPO does not have
-ends in an HJBPPO tag (README: "The diff from PPO"). Read the math, then `train` (Algorithm 1); the plumbing after it
-is bookkeeping.
+carries the HJBPPO tag, and deleting those lines leaves a working PPO (README: "The diff from PPO"). The file reads
+top to bottom: the math, the networks, `train` (Algorithm 1) and its steps; then the plumbing (no math).
 """
 import argparse
+import contextlib
 import csv
 import importlib.metadata
+import io
 import itertools
 import json
 import math
@@ -16,6 +18,7 @@ import random
 import shlex
 import signal
 import sys
+import threading
 import time
 import warnings
 from collections import deque
@@ -32,9 +35,9 @@ PAPER_LAMBDA_HJB = {"Ant-v4": 0.1, "HalfCheetah-v4": 0.1, "Humanoid-v4": 1e-4, "
                     "Swimmer-v4": 1e-4, "Hopper-v4": 0.1, "Walker2d-v4": 0.1}  # HJBPPO: Table 2
 FORMAT = "hjbppo-1"  # tag inside every checkpoint/model file, so a foreign file is recognised
 TIMING_COLUMNS = ("sps", "rollout_s", "update_s")
-LOSS_COLUMNS = ("mse_u", "mse_f", "mse_f_paper", "mse_f_consistent", "policy_loss")
-PROGRESS_COLUMNS = ("update", "global_step", *TIMING_COLUMNS, "episodic_return", *LOSS_COLUMNS,
-                    "entropy", "approx_kl", "clipfrac", "explained_variance", "learning_rate")
+PROGRESS_COLUMNS = ("update", "global_step", *TIMING_COLUMNS, "episodic_return", "mse_u",
+                    "mse_f", "mse_f_paper", "mse_f_consistent",  # HJBPPO: the trained form's MSE_f, and both forms
+                    "policy_loss", "entropy", "approx_kl", "clipfrac", "explained_variance", "learning_rate")
 
 
 def fail(message, code=2):
@@ -42,7 +45,252 @@ def fail(message, code=2):
     raise SystemExit(code)
 
 
-# ----------------------------------------------------------------------------- arguments
+# ----------------------------------------------------------------------------- the math (also on [K, B, ...]: K seeds)
+def gaussian_logprob(actions, mean, log_std):
+    """log N(a | mu, diag(sigma^2)), summed over action dimensions; log_std [..., A] is shared by the batch."""
+    z = (actions - mean) * torch.exp(-log_std.unsqueeze(-2))
+    return (-0.5 * z.pow(2) - log_std.unsqueeze(-2) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def gaussian_entropy(log_std):
+    return (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum(-1)
+
+
+def compute_gae(rewards, values, next_values, terminations, truncations, gamma, gae_lambda):
+    """GAE on [T, N] tensors (Algorithm 1, line 4). A truncated step bootstraps from V of its real final obs, and no
+    sum crosses an episode end:  delta_t = R_t + gamma (1 - terminated_t) V(x_{t+1}) - V(x_t),
+                                 A_t = delta_t + gamma lambda (1 - done_t) A_{t+1},  done = terminated or truncated."""
+    term = terminations.to(values.dtype)
+    not_done = 1.0 - torch.maximum(term, truncations.to(values.dtype))
+    delta = (rewards + gamma * (1.0 - term) * next_values - values).numpy()
+    decay = (gamma * gae_lambda * not_done).numpy()
+    adv = np.zeros_like(delta)
+    last = np.zeros_like(delta[0])
+    for t in reversed(range(len(delta))):  # numpy: a per-step loop of tiny torch ops costs ~10x more
+        last = adv[t] = delta[t] + decay[t] * last
+    advantages = torch.from_numpy(adv)
+    return advantages, advantages + values  # returns: the lambda-return target of MSE_u
+
+
+def hjb_residual(value, x, next_obs, rewards, gamma, dt, create_graph=True):  # HJBPPO
+    # Eq. (6) inside the square, in both forms, from the critic's V(x) and one exact grad_x V (x must be the leaf  # HJBPPO
+    # that V was computed from). Both are -rho V + r + grad_x V . f with f = (x' - x) / dt: the paper form reads  # HJBPPO
+    # rho = -ln(gamma) and r = R per second, the consistent one per step (rho = -ln(gamma) / dt, r = R / dt).  # HJBPPO
+    #     paper:       V(x) ln(gamma)      + R      + grad_x V(x) . (x' - x) / dt     (eq. 6 as printed)  # HJBPPO
+    #     consistent:  V(x) ln(gamma) / dt + R / dt + grad_x V(x) . (x' - x) / dt  # HJBPPO
+    # create_graph=True keeps grad_x V differentiable in the critic's parameters (a double backward).  # HJBPPO
+    (grad_v,) = torch.autograd.grad(value.sum(), x, create_graph=create_graph, retain_graph=True)  # HJBPPO
+    transport = (grad_v * ((next_obs - x.detach()) / dt)).sum(-1)  # HJBPPO: grad_x V . f
+    source = value * math.log(gamma) + rewards  # HJBPPO
+    return {"paper": source + transport, "consistent": source / dt + transport}  # HJBPPO
+
+
+def clipped_surrogate_loss(new_logprob, old_logprob, advantages, clip_coef):
+    """Negated PPO-Clipped objective L(theta) of Algorithm 1, line 6."""
+    ratio = torch.exp(new_logprob - old_logprob)
+    clipped = torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
+    return -torch.min(ratio * advantages, clipped * advantages).mean(-1)
+
+
+def ppo_hjb_loss(agent, mb, args):
+    """Algorithm 1, lines 5-9 on one minibatch: L_clip + vf_coef * MSE_u + lambda_HJB * MSE_f - ent_coef * H.
+    Returns the loss, its parts (detached, the loss columns of progress.csv) and the new log-probabilities."""
+    adv = mb["advantages"]
+    if args.norm_adv:
+        adv = (adv - adv.mean(-1, keepdim=True)) / (adv.std(-1, keepdim=True) + 1e-8)
+    new_logprob = gaussian_logprob(mb["actions"], agent.mean(mb["obs"]), agent.actor_logstd)
+    pg_loss = clipped_surrogate_loss(new_logprob, mb["logprobs"], adv, args.clip_coef)  # line 6
+    x = mb["obs"]
+    x = x.detach().requires_grad_(True)  # HJBPPO: a leaf, so that autograd gives grad_x V of eq. (6)
+    new_value = agent.value(x)
+    hjb = hjb_residual(new_value, x, mb["next_obs"], mb["rewards"], args.gamma, args.dt,  # HJBPPO: eq. (6)
+                       create_graph=args.lambda_hjb > 0)  # HJBPPO: at lambda_hjb = 0 the residual is only logged
+    mse_u = (new_value - mb["returns"]).pow(2)  # eq. (8): MSE_u, with the lambda-return target (README)
+    if args.clip_vloss:
+        v_clipped = mb["values"] + (new_value - mb["values"]).clamp(-args.clip_coef, args.clip_coef)
+        mse_u = torch.max(mse_u, (v_clipped - mb["returns"]).pow(2))
+    parts = {"mse_u": mse_u.mean(-1), "policy_loss": pg_loss}
+    parts["mse_f"] = hjb[args.hjb_form].pow(2).mean(-1)  # HJBPPO: MSE_f of the trained form
+    # Algorithm 1, line 8: J(phi) = 0.5 MSE_u + lambda_HJB MSE_f (vf_coef = 0.5), added to L_clip as in SB3
+    loss = pg_loss + args.vf_coef * parts["mse_u"]
+    if args.lambda_hjb > 0:  # HJBPPO
+        loss = loss + args.lambda_hjb * parts["mse_f"]  # HJBPPO
+    if args.ent_coef:  # a zero weight would still cost its backward
+        loss = loss - args.ent_coef * gaussian_entropy(agent.actor_logstd)
+    parts["mse_f_paper"] = hjb["paper"].detach().pow(2).mean(-1)  # HJBPPO: both forms, logged
+    parts["mse_f_consistent"] = hjb["consistent"].detach().pow(2).mean(-1)  # HJBPPO
+    return loss, {k: v.detach() for k, v in parts.items()}, new_logprob
+
+
+# ----------------------------------------------------------------------------- networks
+def layer_init(layer, gain=math.sqrt(2)):
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def mlp(n_in, n_out, head_gain):
+    return nn.Sequential(layer_init(nn.Linear(n_in, 64)), nn.Tanh(), layer_init(nn.Linear(64, 64)), nn.Tanh(),
+                         layer_init(nn.Linear(64, n_out), head_gain))
+
+
+class Agent(nn.Module):
+    """Gaussian actor and tanh critic (C-infinity, Theorem 1), both fed the raw x: --norm-obs is their first
+    (frozen-per-update) layer, so grad_x V in the HJB residual is the gradient with respect to x itself."""
+
+    def __init__(self, obs_dim, act_dim, norm_obs=False):
+        super().__init__()
+        self.norm_obs = norm_obs
+        self.actor_mean = mlp(obs_dim, act_dim, 0.01)
+        self.actor_logstd = nn.Parameter(torch.zeros(act_dim))  # state-independent log sigma
+        self.critic = mlp(obs_dim, 1, 1.0)
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_var", torch.ones(obs_dim))
+        self.register_buffer("obs_count", torch.zeros((), dtype=torch.float64))
+
+    def normalize(self, x):
+        return (x - self.obs_mean) * torch.rsqrt(self.obs_var + 1e-8) if self.norm_obs else x
+
+    def value(self, x):
+        return self.critic(self.normalize(x)).squeeze(-1)
+
+    def mean(self, x):
+        return self.actor_mean(self.normalize(x))
+
+
+# ----------------------------------------------------------------------------- Algorithm 1
+def train(args):
+    """Algorithm 1: alternate a rollout (line 3), advantages (line 4) and an update (lines 5-9)."""
+    torch.set_num_threads(args.torch_threads)
+    envs = make_envs(args)  # validates env id and spaces before anything is written
+    dt = args.dt or getattr(envs.env.envs[0].unwrapped, "dt", None)  # HJBPPO: the time step of eq. (6)
+    args.dt = float(dt) if dt else fail(f"{args.env_id} has no env.unwrapped.dt; pass its time step with --dt")  # HJBPPO
+    T, N, act_dim = args.num_steps, args.num_envs, envs.single_action_space.shape[0]
+    random.seed(args.seed), np.random.seed(args.seed), torch.manual_seed(args.seed)  # a resume restores them
+    agent = Agent(envs.single_observation_space.shape[0], act_dim, args.norm_obs).to(args.device)
+    optimizer = make_optimizer(agent, args)
+    run = open_run(args, envs, agent, optimizer)  # run["stop"] is set by the first SIGINT/SIGTERM
+    obs, _ = envs.reset(seed=args.seed + run["global_step"])  # a resumed run starts fresh episodes
+    with write_errors_in_one_line(run):  # a full disk: one line, the last checkpoint intact
+        while run["update"] < run["num_updates"] and not run["stop"].is_set():
+            for group, lr in zip(optimizer.param_groups, (args.learning_rate, args.critic_learning_rate)):
+                group["lr"] = (1.0 - run["update"] / run["num_updates"] if args.anneal_lr else 1.0) * lr
+            t0 = time.time()
+            # line 3: run pi_theta for T steps, a_t = mu(x_t) + sigma * eps_t
+            eps = torch.randn((T, N, act_dim), device=args.device)
+            rollout, obs, episodes = collect_rollout(envs, agent, obs, eps, run["stop"])
+            if rollout is None:  # a signal arrived mid-rollout: the checkpoint holds the state before it
+                break
+            rewards = normalize_rewards(rollout, run, args.gamma) if args.norm_reward else None
+            # line 4: advantages A_t (GAE) and the lambda-return targets of MSE_u, as one flat batch
+            batch = compute_advantages(agent, rollout, args, rewards)
+            rollout_s, t0 = time.time() - t0, time.time()
+            # lines 5-9: epochs of minibatch steps on L_clip + 0.5 MSE_u + lambda_HJB MSE_f
+            perms = [torch.randperm(T * N, device=args.device) for _ in range(args.update_epochs)]
+            losses, new_logprobs = update_networks(agent, optimizer, batch, perms, args)
+            run["update"], run["global_step"] = run["update"] + 1, run["global_step"] + T * N
+            log_update(run, args, batch, episodes, losses, new_logprobs, gaussian_entropy(agent.actor_logstd).item(),
+                       optimizer.param_groups[0]["lr"], rollout_s, time.time() - t0)
+            if not all(math.isfinite(v) for v in losses.values()):
+                close_files(run)
+                fail(f"a loss became non-finite at update {run['update']} ("
+                     + ", ".join(f"{k} {v:.4g}" for k, v in losses.items()) + "); lower --learning-rate"
+                     + " or --lambda-hjb"  # HJBPPO
+                     + f". Logs so far are in {run['dir']}", code=1)
+            run["boundary"] = boundary_state(run)  # what a checkpoint holds besides the networks and optimizer
+            if (args.checkpoint_every and run["update"] % args.checkpoint_every == 0) or run["update"] == run["num_updates"]:
+                checkpoint(run, args)
+        return close_run(run, args, agent)
+
+
+def collect_rollout(envs, agent, obs, eps, stop=None):
+    """Algorithm 1, line 3: T steps of a_t = mu(x_t) + sigma * eps_t ~ N(mu(x_t), sigma^2), eps: [T, N, A]. Returns the
+    rollout (numpy [T, N, ...]; next_obs is the real x_{t+1}), the obs to act on next, and (steps into the rollout,
+    return, length) of each finished episode; the rollout is None if the `stop` event was set (by a signal)."""
+    T, N, act_dim = eps.shape
+    noise = (agent.actor_logstd.exp() * eps).detach().cpu().numpy()
+    policy_mean, low, high = numpy_policy_mean(agent), envs.single_action_space.low, envs.single_action_space.high
+    ro = {"obs": np.zeros((T, N, obs.shape[-1]), np.float32), "next_obs": np.zeros((T, N, obs.shape[-1]), np.float32),
+          "actions": np.zeros((T, N, act_dim), np.float32), "rewards": np.zeros((T, N), np.float32),
+          "terminations": np.zeros((T, N), bool), "truncations": np.zeros((T, N), bool)}
+    episodes = []
+    for t in range(T):
+        ro["obs"][t] = obs
+        ro["actions"][t] = policy_mean(ro["obs"][t]) + noise[t]  # stored unclipped; env gets it clipped
+        obs, ro["next_obs"][t], ro["rewards"][t], ro["terminations"][t], ro["truncations"][t], info = step_envs(
+            envs, np.clip(ro["actions"][t], low, high))
+        for i in np.flatnonzero(ro["terminations"][t] | ro["truncations"][t]):  # RecordEpisodeStatistics' tally
+            episodes.append(((t + 1) * N, float(info["episode"]["r"][i]), int(info["episode"]["l"][i])))
+        if stop is not None and stop.is_set():
+            return None, obs, episodes
+    return ro, obs, episodes
+
+
+def compute_advantages(agent, ro, args, rewards=None):
+    """Algorithm 1, line 4: V(x_t), V(x_{t+1}) and the old log-probabilities in one batched pass, then GAE.
+    Returns the flat batch [T * N, ...] that the update samples minibatches from. rewards: scaled ones, if any."""
+    T, N = ro["rewards"].shape
+    flat = {k: torch.from_numpy(ro[k]).to(args.device).reshape(T * N, -1) for k in ("obs", "next_obs", "actions")}
+    rewards = torch.from_numpy(ro["rewards"]) if rewards is None else rewards
+    with torch.no_grad():
+        values = agent.value(flat["obs"]).cpu().reshape(T, N)
+        next_values = agent.value(flat["next_obs"]).cpu().reshape(T, N)
+        logprobs = gaussian_logprob(flat["actions"], agent.mean(flat["obs"]), agent.actor_logstd)
+    advantages, returns = compute_gae(rewards, values, next_values, torch.from_numpy(ro["terminations"]),
+                                      torch.from_numpy(ro["truncations"]), args.gamma, args.gae_lambda)
+    batch = {k: v.to(args.device).reshape(-1) for k, v in (("advantages", advantages), ("returns", returns),
+                                                            ("values", values))}
+    batch["rewards"] = rewards.to(args.device).reshape(-1)  # HJBPPO: R_t of eq. (6)
+    return {**flat, "logprobs": logprobs, **batch}
+
+
+def update_networks(agent, optimizer, batch, perms, args):
+    """Algorithm 1, lines 5-9: for each epoch's permutation, minibatch steps of one Adam on ppo_hjb_loss, as in SB3.
+    Returns the mean of each loss part over all minibatches and each sample's log-probability at its step."""
+    batch_size, mbs = len(batch["obs"]), args.minibatch_size
+    flat_params = [p for group in optimizer.param_groups for p in group["params"]]
+    losses, new_logprobs = [], torch.zeros((len(perms), batch_size), device=args.device)
+    for epoch, perm in enumerate(perms):
+        shuffled = {k: v[perm] for k, v in batch.items()}  # one gather per epoch; minibatches are views
+        for start in range(0, batch_size, mbs):
+            loss, parts, new_logprob = ppo_hjb_loss(agent, {k: v[start:start + mbs] for k, v in shuffled.items()},
+                                                    args)
+            optimizer.zero_grad(set_to_none=False)
+            loss.backward()
+            nn.utils.clip_grad_norm_(flat_params, args.max_grad_norm, foreach=True)
+            optimizer.step()
+            losses.append(parts)
+            new_logprobs[epoch, perm[start:start + mbs]] = new_logprob.detach()
+    if args.norm_obs:  # frozen during the update above; refreshed for the next rollout
+        agent.obs_mean, agent.obs_var, agent.obs_count = update_running_moments(
+            agent.obs_mean, agent.obs_var, agent.obs_count, batch["obs"])
+    return {k: v.item() for k, v in mean_losses(losses).items()}, new_logprobs
+
+
+def mean_losses(losses):
+    """{name: mean over the minibatches} of the loss parts, as 0-d (or [K]) tensors. A float32 column mean depends on
+    how many columns are stacked with it; stacks of 2 or 3, as here, give the logs of earlier versions bit for bit."""
+    groups = [("mse_u", "policy_loss")]
+    groups.append(("mse_f", "mse_f_paper", "mse_f_consistent"))  # HJBPPO
+    means = {}
+    for keys in groups:
+        stacked = torch.stack([torch.stack([m[k] for k in keys], -1) for m in losses])  # [minibatches, ..., keys]
+        means.update(zip(keys, stacked.mean(0).unbind(-1)))
+    return means
+
+
+def normalize_rewards(ro, run, gamma):
+    """--norm-reward, as SB3's VecNormalize: divide by the std of the running discounted return."""
+    returns = np.zeros_like(ro["rewards"])
+    for t in range(len(returns)):
+        run["discounted"] = run["discounted"] * gamma + ro["rewards"][t]
+        returns[t] = run["discounted"]
+        run["discounted"][ro["terminations"][t] | ro["truncations"][t]] = 0.0
+    run["ret_moments"] = update_running_moments(*run["ret_moments"], torch.from_numpy(returns).reshape(-1))
+    return torch.from_numpy(ro["rewards"]) * torch.rsqrt(run["ret_moments"][1] + 1e-8)
+
+
+# ----------------------------------------------------------------------------- plumbing: arguments (no math below)
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description="HJBPPO (lambda-hjb > 0) or PPO (lambda-hjb 0) on a Gymnasium Box env.",
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -111,20 +359,18 @@ def check_args(args):
             fail(f"the paper has no lambda_HJB for {args.env_id}; pass --lambda-hjb (0 for plain PPO)")  # HJBPPO
         args.lambda_hjb = PAPER_LAMBDA_HJB[task]  # HJBPPO
     args.critic_learning_rate = args.learning_rate if args.critic_learning_rate is None else args.critic_learning_rate
-    if not args.lambda_hjb >= 0:  # HJBPPO
-        fail(f"--lambda-hjb must be >= 0, got {args.lambda_hjb}")  # HJBPPO
-    if not 0 < args.gamma <= 1:
-        fail(f"--gamma must lie in (0, 1], got {args.gamma}")
-    if not 0 <= args.gae_lambda <= 1:
-        fail(f"--gae-lambda must lie in [0, 1], got {args.gae_lambda}")
-    for name in ("num_envs", "num_steps", "update_epochs", "minibatch_size", "total_timesteps", "torch_threads",
-                 "learning_rate", "critic_learning_rate", "eval_episodes"):
-        if not getattr(args, name) > 0:
-            fail(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.dt is not None and not args.dt > 0:  # HJBPPO
-        fail(f"--dt must be positive, got {args.dt}")  # HJBPPO
-    if args.checkpoint_every < 0 or args.clip_coef < 0 or args.max_grad_norm <= 0:
-        fail("--checkpoint-every and --clip-coef must be >= 0, --max-grad-norm > 0")
+    rules = [(n, getattr(args, n) > 0, "be positive") for n in (
+        "num_envs", "num_steps", "update_epochs", "minibatch_size", "total_timesteps", "torch_threads", "learning_rate",
+        "critic_learning_rate", "max_grad_norm", "eval_episodes")]
+    rules += [(n, getattr(args, n) >= 0, "be >= 0") for n in ("checkpoint_every", "clip_coef", "vf_coef", "ent_coef")]
+    rules += [("gamma", 0 < args.gamma <= 1, "lie in (0, 1]"), ("gae_lambda", 0 <= args.gae_lambda <= 1, "lie in [0, 1]")]
+    rules += [("lambda_hjb", args.lambda_hjb >= 0, "be >= 0"), ("dt", args.dt is None or args.dt > 0, "be positive")]  # HJBPPO
+    for name, ok, rule in rules:
+        if not ok:
+            fail(f"--{name.replace('_', '-')} must {rule}, got {getattr(args, name)}")
+    top = 2**32 - 1 - args.total_timesteps - args.num_envs  # the envs are seeded with seed + step + env index
+    if not 0 <= args.seed <= top:
+        fail(f"--seed must lie in [0, {top}] (NumPy's seeds are 32-bit; env seeds add the step), got {args.seed}")
     batch = args.num_steps * args.num_envs
     if args.minibatch_size > batch:
         fail(f"--minibatch-size {args.minibatch_size} exceeds the rollout of {batch} steps; lower it")
@@ -136,16 +382,11 @@ def check_args(args):
 
 
 def check_machine(args):
-    """What the machine must offer (device, run directory, renderer, wandb), checked before anything is written."""
+    """What the machine must offer (device, renderer, wandb), checked before anything is written."""
     try:
         torch.zeros(1, device=args.device)
     except Exception as e:  # an unknown device string, or a torch built without that backend
         fail(f"--device {args.device} is not usable here ({str(e).splitlines()[0]}); use --device cpu")
-    parent = os.path.abspath(args.run_dir)
-    while not os.path.exists(parent):
-        parent = os.path.dirname(parent)
-    if not (os.path.isdir(parent) and os.access(parent, os.W_OK)):
-        fail(f"--run-dir {args.run_dir} cannot be created ({parent} is not a writable directory); pick another")
     if args.track:
         try:
             import wandb  # noqa: F401
@@ -186,10 +427,7 @@ def make_envs(args):
     """SAME_STEP autoreset: step() returns the reset obs, and the true final obs x_{t+1} is in info."""
     envs = gym.vector.SyncVectorEnv([lambda: make_env(args.env_id)] * args.num_envs,
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    dt = args.dt if args.dt is not None else getattr(envs.envs[0].unwrapped, "dt", None)  # HJBPPO
-    if dt is None:  # HJBPPO
-        fail(f"{args.env_id} has no env.unwrapped.dt; pass its time step with --dt")  # HJBPPO
-    return gym.wrappers.vector.RecordEpisodeStatistics(envs), float(dt)
+    return gym.wrappers.vector.RecordEpisodeStatistics(envs)
 
 
 def step_envs(envs, actions):
@@ -197,48 +435,14 @@ def step_envs(envs, actions):
     ended, obs is the next episode's reset obs and x_{t+1} the final obs in info["final_obs"]: the reset obs in GAE
     or eq. (6) would invent a jump (x_{t+1} - x_t) / dt that the dynamics never made."""
     obs, rewards, terminated, truncated, info = envs.step(actions)
-    next_obs = obs.copy() if "episode" in info else obs  # "episode": RecordEpisodeStatistics saw an episode end
-    for i in np.flatnonzero(info["_episode"]) if "episode" in info else ():
+    ended = terminated | truncated
+    next_obs = obs.copy() if ended.any() else obs
+    for i in np.flatnonzero(ended):
         next_obs[i] = info["final_obs"][i]
     return obs, next_obs, rewards, terminated, truncated, info
 
 
-# ----------------------------------------------------------------------------- networks
-def layer_init(layer, gain=math.sqrt(2)):
-    nn.init.orthogonal_(layer.weight, gain)
-    nn.init.zeros_(layer.bias)
-    return layer
-
-
-def mlp(n_in, n_out, head_gain):
-    return nn.Sequential(layer_init(nn.Linear(n_in, 64)), nn.Tanh(), layer_init(nn.Linear(64, 64)), nn.Tanh(),
-                         layer_init(nn.Linear(64, n_out), head_gain))
-
-
-class Agent(nn.Module):
-    """Gaussian actor and tanh critic (C-infinity, Theorem 1), both fed the raw x: --norm-obs is their first
-    (frozen-per-update) layer, so grad_x V in the HJB residual is the gradient with respect to x itself."""
-
-    def __init__(self, obs_dim, act_dim, norm_obs=False):
-        super().__init__()
-        self.norm_obs = norm_obs
-        self.actor_mean = mlp(obs_dim, act_dim, 0.01)
-        self.actor_logstd = nn.Parameter(torch.zeros(act_dim))  # state-independent log sigma
-        self.critic = mlp(obs_dim, 1, 1.0)
-        self.register_buffer("obs_mean", torch.zeros(obs_dim))
-        self.register_buffer("obs_var", torch.ones(obs_dim))
-        self.register_buffer("obs_count", torch.zeros((), dtype=torch.float64))
-
-    def normalize(self, x):
-        return (x - self.obs_mean) * torch.rsqrt(self.obs_var + 1e-8) if self.norm_obs else x
-
-    def value(self, x):
-        return self.critic(self.normalize(x)).squeeze(-1)
-
-    def mean(self, x):
-        return self.actor_mean(self.normalize(x))
-
-
+# ----------------------------------------------------------------------------- plumbing: the optimizer and the rollout actor, fast
 def make_optimizer(agent, args):
     """Speed trick for `torch.optim.Adam([{actor params, lr: alpha_1}, {critic params, lr: alpha_2}], eps=1e-5)`
     (Algorithm 1, lines 7, 9): each group's parameters and gradients become views into one flat buffer, so the fused
@@ -282,200 +486,15 @@ def update_running_moments(mean, var, count, batch):
     return (mean.double() + delta * n / total).to(mean.dtype), new_var.to(var.dtype), total
 
 
-# ----------------------------------------------------------------------------- the math
-def gaussian_logprob(actions, mean, log_std):
-    """log N(a | mu, diag(sigma^2)), summed over action dimensions."""
-    z = (actions - mean) * torch.exp(-log_std)
-    return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-
-
-def gaussian_entropy(log_std):
-    return (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum()
-
-
-def compute_gae(rewards, values, next_values, terminations, truncations, gamma, gae_lambda):
-    """GAE on [T, N] tensors (Algorithm 1, line 4). A truncated step bootstraps from V of its real final obs, and no
-    sum crosses an episode end:  delta_t = R_t + gamma (1 - terminated_t) V(x_{t+1}) - V(x_t),
-                                 A_t = delta_t + gamma lambda (1 - done_t) A_{t+1},  done = terminated or truncated."""
-    term = terminations.to(values.dtype)
-    not_done = 1.0 - torch.maximum(term, truncations.to(values.dtype))
-    delta = (rewards + gamma * (1.0 - term) * next_values - values).numpy()
-    decay = (gamma * gae_lambda * not_done).numpy()
-    adv = np.zeros_like(delta)
-    last = np.zeros_like(delta[0])
-    for t in reversed(range(len(delta))):  # numpy: a per-step loop of tiny torch ops costs ~10x more
-        last = adv[t] = delta[t] + decay[t] * last
-    advantages = torch.from_numpy(adv)
-    return advantages, advantages + values  # returns: the lambda-return target of MSE_u
-
-
-def hjb_residual(critic, obs, next_obs, rewards, gamma, dt, create_graph=True):  # HJBPPO
-    """Eq. (6) inside the square, in both forms, from one critic pass and one exact grad_x V; {"paper",
-    "consistent", "value": V(x)}. Both are -rho V + r + grad_x V . f with f = (x' - x)/dt: the paper form reads
-    rho = -ln(gamma) and r = R per second, the consistent one per step (rho = -ln(gamma)/dt, r = R/dt; README).
-        paper:       V(x) ln(gamma)      + R      + grad_x V(x) . (x' - x) / dt     (eq. 6 as printed)
-        consistent:  V(x) ln(gamma) / dt + R / dt + grad_x V(x) . (x' - x) / dt
-    create_graph=True keeps grad_x V differentiable in the critic's parameters (a double backward)."""
-    x = obs.detach().requires_grad_(True)  # HJBPPO
-    value = critic(x).reshape(-1)
-    (grad_v,) = torch.autograd.grad(value.sum(), x, create_graph=create_graph, retain_graph=True)  # HJBPPO
-    transport = (grad_v * ((next_obs - x.detach()) / dt)).sum(-1)  # HJBPPO: grad_x V . f
-    source = value * math.log(gamma) + rewards  # HJBPPO
-    return {"paper": source + transport, "consistent": source / dt + transport, "value": value}  # HJBPPO
-
-
-def clipped_surrogate_loss(new_logprob, old_logprob, advantages, clip_coef):
-    """Negated PPO-Clipped objective L(theta) of Algorithm 1, line 6."""
-    ratio = torch.exp(new_logprob - old_logprob)
-    clipped = torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
-    return -torch.min(ratio * advantages, clipped * advantages).mean()
-
-
-def ppo_hjb_loss(agent, mb, args, dt):
-    """Algorithm 1, lines 5-9 on one minibatch: L_clip + vf_coef * MSE_u + lambda_HJB * MSE_f - ent_coef * H.
-    Returns the loss, its parts (LOSS_COLUMNS, detached) and the new log-probabilities."""
-    adv = mb["advantages"]
-    if args.norm_adv:
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    new_logprob = gaussian_logprob(mb["actions"], agent.mean(mb["obs"]), agent.actor_logstd)
-    pg_loss = clipped_surrogate_loss(new_logprob, mb["logprobs"], adv, args.clip_coef)  # line 6
-    # eq. (6): the residual; one critic pass gives V(x) to MSE_u too. With lambda_hjb = 0 it is only logged.
-    hjb = hjb_residual(agent.value, mb["obs"], mb["next_obs"], mb["rewards"], args.gamma, dt,  # HJBPPO
-                       create_graph=args.lambda_hjb > 0)  # HJBPPO
-    new_value = hjb["value"]  # V(x) of the same pass
-    mse_u = (new_value - mb["returns"]).pow(2)  # eq. (8): MSE_u, with the lambda-return target (README)
-    if args.clip_vloss:
-        v_clipped = mb["values"] + (new_value - mb["values"]).clamp(-args.clip_coef, args.clip_coef)
-        mse_u = torch.max(mse_u, (v_clipped - mb["returns"]).pow(2))
-    mse_u = mse_u.mean()
-    mse_f = hjb[args.hjb_form].pow(2).mean()  # HJBPPO: eq. (6), MSE_f of the trained form
-    # Algorithm 1, line 8: J(phi) = 0.5 MSE_u + lambda_HJB MSE_f (vf_coef = 0.5), added to L_clip as in SB3
-    loss = pg_loss + args.vf_coef * mse_u
-    if args.lambda_hjb > 0:  # HJBPPO
-        loss = loss + args.lambda_hjb * mse_f  # HJBPPO
-    if args.ent_coef:  # a zero weight would still cost its backward
-        loss = loss - args.ent_coef * gaussian_entropy(agent.actor_logstd)
-    parts = {"mse_u": mse_u, "mse_f": mse_f, "mse_f_paper": hjb["paper"].detach().pow(2).mean(),  # HJBPPO: both forms
-             "mse_f_consistent": hjb["consistent"].detach().pow(2).mean(), "policy_loss": pg_loss}  # HJBPPO: logged
-    return loss, {k: v.detach() for k, v in parts.items()}, new_logprob
-
-
-# ----------------------------------------------------------------------------- Algorithm 1
-def train(args):
-    """Algorithm 1: alternate a rollout (line 3), advantages (line 4) and an update (lines 5-9)."""
-    torch.set_num_threads(args.torch_threads)
-    envs, dt = make_envs(args)  # validates env id, spaces and dt before anything is written
-    T, N, act_dim = args.num_steps, args.num_envs, envs.single_action_space.shape[0]
-    random.seed(args.seed), np.random.seed(args.seed), torch.manual_seed(args.seed)  # a resume restores them
-    agent = Agent(envs.single_observation_space.shape[0], act_dim, args.norm_obs).to(args.device)
-    optimizer = make_optimizer(agent, args)
-    run = open_run(args, envs, agent, optimizer, dt)
-    obs, _ = envs.reset(seed=args.seed + run["global_step"])  # a resumed run starts fresh episodes
-    while run["update"] < run["num_updates"] and not run["stop"]:
-        for group, lr in zip(optimizer.param_groups, (args.learning_rate, args.critic_learning_rate)):
-            group["lr"] = (1.0 - run["update"] / run["num_updates"] if args.anneal_lr else 1.0) * lr
-        t0 = time.time()
-        # line 3: run pi_theta for T steps, a_t = mu(x_t) + sigma * eps_t
-        eps = torch.randn((T, N, act_dim), device=args.device)
-        rollout, obs, episodes = collect_rollout(envs, agent, obs, eps, run["stop"])
-        if run["stop"]:
-            break
-        rewards = normalize_rewards(rollout, run, args.gamma) if args.norm_reward else None
-        # line 4: advantages A_t (GAE) and the lambda-return targets of MSE_u, as one flat batch
-        batch = compute_advantages(agent, rollout, args, rewards)
-        rollout_s, t0 = time.time() - t0, time.time()
-        # lines 5-9: epochs of minibatch steps on L_clip + 0.5 MSE_u + lambda_HJB MSE_f
-        perms = [torch.randperm(T * N, device=args.device) for _ in range(args.update_epochs)]
-        losses, new_logprobs = update_networks(agent, optimizer, batch, perms, args, dt)
-        log_update(run, args, agent, optimizer, batch, episodes, losses, new_logprobs, rollout_s, time.time() - t0)
-    return close_run(run, args, agent)
-
-
-def collect_rollout(envs, agent, obs, eps, stop=None):
-    """Algorithm 1, line 3: T steps of a_t = mu(x_t) + sigma * eps_t ~ N(mu(x_t), sigma^2), eps: [T, N, A]. Returns the
-    rollout (numpy [T, N, ...]; next_obs is the real x_{t+1}), the obs to act on next, and (steps into the rollout,
-    return, length) of each finished episode; the rollout is None if `stop` became truthy (a signal)."""
-    T, N, act_dim = eps.shape
-    noise = (agent.actor_logstd.exp() * eps).detach().cpu().numpy()
-    policy_mean, low, high = numpy_policy_mean(agent), envs.single_action_space.low, envs.single_action_space.high
-    ro = {"obs": np.zeros((T, N, obs.shape[-1]), np.float32), "next_obs": np.zeros((T, N, obs.shape[-1]), np.float32),
-          "actions": np.zeros((T, N, act_dim), np.float32), "rewards": np.zeros((T, N), np.float32),
-          "terminations": np.zeros((T, N), bool), "truncations": np.zeros((T, N), bool)}
-    episodes = []
-    for t in range(T):
-        ro["obs"][t] = obs
-        ro["actions"][t] = policy_mean(ro["obs"][t]) + noise[t]  # stored unclipped; env gets it clipped
-        obs, ro["next_obs"][t], ro["rewards"][t], ro["terminations"][t], ro["truncations"][t], info = step_envs(
-            envs, np.clip(ro["actions"][t], low, high))
-        for i in np.flatnonzero(info["_episode"]) if "episode" in info else ():
-            episodes.append(((t + 1) * N, float(info["episode"]["r"][i]), int(info["episode"]["l"][i])))
-        if stop:
-            return None, obs, episodes
-    return ro, obs, episodes
-
-
-def compute_advantages(agent, ro, args, rewards=None):
-    """Algorithm 1, line 4: V(x_t), V(x_{t+1}) and the old log-probabilities in one batched pass, then GAE.
-    Returns the flat batch [T * N, ...] that the update samples minibatches from. rewards: scaled ones, if any."""
-    T, N = ro["rewards"].shape
-    flat = {k: torch.from_numpy(ro[k]).to(args.device).reshape(T * N, -1) for k in ("obs", "next_obs", "actions")}
-    rewards = torch.from_numpy(ro["rewards"]) if rewards is None else rewards
-    with torch.no_grad():
-        values = agent.value(flat["obs"]).cpu().reshape(T, N)
-        next_values = agent.value(flat["next_obs"]).cpu().reshape(T, N)
-        logprobs = gaussian_logprob(flat["actions"], agent.mean(flat["obs"]), agent.actor_logstd)
-    advantages, returns = compute_gae(rewards, values, next_values, torch.from_numpy(ro["terminations"]),
-                                      torch.from_numpy(ro["truncations"]), args.gamma, args.gae_lambda)
-    return {**flat, "logprobs": logprobs, **{k: v.to(args.device).reshape(-1) for k, v in (
-        ("advantages", advantages), ("returns", returns), ("values", values), ("rewards", rewards))}}
-
-
-def update_networks(agent, optimizer, batch, perms, args, dt):
-    """Algorithm 1, lines 5-9: for each epoch's permutation, minibatch steps of one Adam on ppo_hjb_loss, as in SB3.
-    Returns the mean of each loss part over all minibatches and each sample's log-probability at its step."""
-    batch_size, mbs = len(batch["obs"]), args.minibatch_size
-    flat_params = [p for group in optimizer.param_groups for p in group["params"]]
-    losses, new_logprobs = [], torch.zeros((len(perms), batch_size), device=args.device)
-    for epoch, perm in enumerate(perms):
-        shuffled = {k: v[perm] for k, v in batch.items()}  # one gather per epoch; minibatches are views
-        for start in range(0, batch_size, mbs):
-            loss, parts, new_logprob = ppo_hjb_loss(agent, {k: v[start:start + mbs] for k, v in shuffled.items()},
-                                                    args, dt)
-            optimizer.zero_grad(set_to_none=False)
-            loss.backward()
-            nn.utils.clip_grad_norm_(flat_params, args.max_grad_norm, foreach=True)
-            optimizer.step()
-            losses.append(parts)
-            new_logprobs[epoch, perm[start:start + mbs]] = new_logprob.detach()
-    if args.norm_obs:  # frozen during the update above; refreshed for the next rollout
-        agent.obs_mean, agent.obs_var, agent.obs_count = update_running_moments(
-            agent.obs_mean, agent.obs_var, agent.obs_count, batch["obs"])
-    means = {}
-    for keys in (("mse_u", "mse_f", "policy_loss"), ("mse_f_paper", "mse_f_consistent")):  # first: as in earlier logs
-        means.update(zip(keys, torch.stack([torch.stack([m[k] for k in keys]) for m in losses]).mean(0).tolist()))
-    return means, new_logprobs
-
-
-def normalize_rewards(ro, run, gamma):
-    """--norm-reward, as SB3's VecNormalize: divide by the std of the running discounted return."""
-    returns = np.zeros_like(ro["rewards"])
-    for t in range(len(returns)):
-        run["discounted"] = run["discounted"] * gamma + ro["rewards"][t]
-        returns[t] = run["discounted"]
-        run["discounted"][ro["terminations"][t] | ro["truncations"][t]] = 0.0
-    run["ret_moments"] = update_running_moments(*run["ret_moments"], torch.from_numpy(returns).reshape(-1))
-    return torch.from_numpy(ro["rewards"]) * torch.rsqrt(run["ret_moments"][1] + 1e-8)
-
-
-# ----------------------------------------------------------------------------- run plumbing (no math below)
-def open_run(args, envs, agent, optimizer, dt):
-    """The run's directory, logs, counters and signal handlers; a resume restores them from its checkpoint."""
+# ----------------------------------------------------------------------------- plumbing: the run
+def open_run(args, envs, agent, optimizer):
+    """The run's directory, logs, counters and signal handler; a resume restores them from its checkpoint."""
     run = {"update": 0, "global_step": 0, "num_updates": args.total_timesteps // (args.num_steps * args.num_envs),
            "recent_returns": deque(maxlen=50), "discounted": np.zeros(args.num_envs),  # --norm-reward's state
            "ret_moments": (torch.zeros(()), torch.ones(()), torch.zeros((), dtype=torch.float64)),
-           "envs": envs, "agent": agent, "optimizer": optimizer, "wandb": None, "stop": {}}
+           "envs": envs, "agent": agent, "optimizer": optimizer, "wandb": None, "stop": threading.Event()}
+    ckpt = load_file(args.resume, need="checkpoint") if args.resume else {}
     if args.resume:
-        ckpt = load_file(args.resume, need="checkpoint")
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])
         run.update({k: ckpt[k] for k in ("ret_moments", "update", "global_step")}, dir=os.path.dirname(args.resume))
@@ -483,47 +502,62 @@ def open_run(args, envs, agent, optimizer, dt):
         rng = ckpt["rng"]
         random.setstate(rng["python"]), torch.set_rng_state(rng["torch"])
         np.random.set_state((rng["numpy"][0], np.array(rng["numpy"][1], dtype=np.uint32), *rng["numpy"][2:]))
-        for name, column in (("progress", "update"), ("episodes", "global_step")):  # rows past the checkpoint: redone
-            path = os.path.join(run["dir"], name + ".csv")
-            with open(path, newline="") as f:
-                rows = list(csv.reader(f))
-            keep = [rows[0]] + [r for r in rows[1:] if int(r[rows[0].index(column)]) <= run[column]]
-            with open(path + ".tmp", "w", newline="") as f:
-                csv.writer(f).writerows(keep)
-            os.replace(path + ".tmp", path)
         print(f"resuming {run['dir']} at update {run['update']}, step {run['global_step']}")
     else:  # a new directory, never an existing run's (a --run-name was checked free)
         base = os.path.join(args.run_dir, args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__"
                                                            f"{int(time.time())}")
         candidates = itertools.chain([base], (f"{base}_{i}" for i in itertools.count(1)))
-        run["dir"] = next(d for d in candidates if not os.path.exists(d))
-        os.makedirs(run["dir"])
+        run["dir"] = make_run_dir(next(d for d in candidates if not os.path.exists(d)), "--run-dir")
+    open_logs(run, args, "hjbppo.py", resumed=bool(args.resume), wandb_id=ckpt.get("wandb_id"))
+
+    def handler(signum, frame):  # a first SIGINT/SIGTERM: finish this step, checkpoint, exit; a second: exit now
+        if run["stop"].is_set():
+            raise SystemExit(128 + signum)
+        run["signal"] = signum
+        run["stop"].set()
+        print(f"\n{signal.Signals(signum).name}: stopping after this step (again to quit now)", file=sys.stderr)
+    run["previous_handlers"] = signal.signal(signal.SIGINT, handler), signal.signal(signal.SIGTERM, handler)
+    run["boundary"] = boundary_state(run)  # an interrupt mid-rollout checkpoints this, dropping the partial rollout
+    return run
+
+
+def make_run_dir(path, flag):
+    try:  # tried, not predicted: as root os.access says yes to /proc, where mkdir fails
+        os.makedirs(path)
+    except OSError as e:
+        fail(f"{flag} {path} cannot be created ({e.strerror}); pick another")
+    return path
+
+
+def open_logs(run, args, engine, resumed, wandb_id=None):
+    """config.json, TensorBoard (and W&B) and the CSVs of run["dir"]. A resumed run drops the rows past its checkpoint
+    (they are redone) and appends."""
+    for name, column in (("progress", "update"), ("episodes", "global_step")) if resumed else ():
+        with open(path := os.path.join(run["dir"], name + ".csv"), newline="") as f:
+            rows = list(csv.reader(f))
+        keep = [rows[0]] + [r for r in rows[1:] if len(r) == len(rows[0])  # a row cut short by a full disk: gone
+                            and int(r[rows[0].index(column)]) <= run[column]]
+        csv.writer(text := io.StringIO()).writerows(keep)
+        save_file(path, text.getvalue().encode())
     versions = {n: importlib.metadata.version(n) for n in ("torch", "gymnasium", "mujoco", "numpy")}
-    with open(os.path.join(run["dir"], "config.json"), "w") as f:  # a resume may have extended --total-timesteps
-        json.dump({"args": vars(args), "dt": dt, "lambda_hjb": args.lambda_hjb, "env_version": args.env_id[-2:],
-                   "versions": {"python": sys.version.split()[0], **versions}}, f, indent=2)
+    config = {"args": vars(args), "engine": engine, "env_version": args.env_id[-2:]}  # a resume may extend the run
+    config.update(dt=args.dt, lambda_hjb=args.lambda_hjb)  # HJBPPO
+    config["versions"] = {"python": sys.version.split()[0], **versions}
+    save_file(os.path.join(run["dir"], "config.json"), json.dumps(config, indent=2).encode())
     if args.track:  # as CleanRL: W&B mirrors the TensorBoard scalars (its files go to ./wandb)
         import wandb
         run["wandb"] = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
-                                  name=os.path.basename(run["dir"]), sync_tensorboard=True)
+                                  name=os.path.basename(run["dir"]), sync_tensorboard=True, id=wandb_id,
+                                  resume="allow")  # a resume continues its W&B run: the id is in the checkpoint
     from torch.utils.tensorboard import SummaryWriter  # late: slow to import; purge_step hides redone steps
-    run["writer"] = SummaryWriter(run["dir"], purge_step=run["global_step"] + 1 if args.resume else None)
+    run["writer"] = SummaryWriter(run["dir"], purge_step=run["global_step"] + 1 if resumed else None)
     for name, header in (("progress", PROGRESS_COLUMNS),
                          ("episodes", ("global_step", "episodic_return", "episodic_length"))):
         run[name + "_file"] = open(os.path.join(run["dir"], name + ".csv"), "a", newline="")
         run[name] = csv.writer(run[name + "_file"])
         if run[name + "_file"].tell() == 0:  # a new run (a resumed one appends)
             run[name].writerow(header)
-
-    def handler(signum, frame):  # a first SIGINT/SIGTERM: finish this step, checkpoint, exit; a second: exit now
-        if run["stop"]:
-            raise SystemExit(128 + signum)
-        run["stop"]["signal"] = signum
-        print(f"\n{signal.Signals(signum).name}: stopping after this step (again to quit now)", file=sys.stderr)
-    run["previous_handlers"] = signal.signal(signal.SIGINT, handler), signal.signal(signal.SIGTERM, handler)
     run["start_time"], run["start_step"] = time.time(), run["global_step"]
-    run["boundary"] = boundary_state(run)  # an interrupt mid-rollout checkpoints this, dropping the partial rollout
-    return run
 
 
 def boundary_state(run):
@@ -535,18 +569,32 @@ def boundary_state(run):
 
 
 def checkpoint(run, args):
-    """Written to a temporary file, then renamed: an interrupted write leaves the previous checkpoint intact."""
+    """The networks, the optimizer and the state at the last update's end (run["boundary"])."""
     path = os.path.join(run["dir"], "checkpoint.pt")
-    torch.save({"format": FORMAT, "args": vars(args), "agent": run["agent"].state_dict(),
-                "optimizer": run["optimizer"].state_dict(), **run["boundary"]}, path + ".tmp")
-    os.replace(path + ".tmp", path)
+    save_file(path, {"format": FORMAT, "args": vars(args), "agent": run["agent"].state_dict(), "optimizer": run[
+        "optimizer"].state_dict(), "wandb_id": run["wandb"] and run["wandb"].id, **run["boundary"]})
 
 
-def log_update(run, args, agent, optimizer, batch, episodes, losses, new_logprobs, rollout_s, update_s):
-    """One progress row, TensorBoard (and W&B) scalars and a console line per update, whatever lambda_hjb is (the
-    paper plots the HJB loss of PPO too); then the update's checkpoint."""
-    start_step = run["global_step"]
-    run["update"], run["global_step"] = run["update"] + 1, start_step + len(batch["obs"])
+def save_file(path, data):
+    """Write bytes (or a torch object, serialised in memory so that a short write is an OSError naming its cause) to a
+    temporary file, then rename it: a failed write (a full disk) leaves the previous file intact and no .tmp behind."""
+    if not isinstance(data, bytes):
+        torch.save(data, buffer := io.BytesIO())
+        data = buffer.getvalue()
+    try:
+        with open(path + ".tmp", "wb") as f:
+            f.write(data)
+        os.replace(path + ".tmp", path)
+    except OSError as e:
+        if os.path.exists(path + ".tmp"):
+            os.remove(path + ".tmp")
+        raise OSError(e.errno, e.strerror, path) from None  # f.write's error does not name the file
+
+
+def log_update(run, args, batch, episodes, losses, new_logprobs, entropy, learning_rate, rollout_s, update_s):
+    """One progress row, TensorBoard (and W&B) scalars and a console line for the update just counted, whatever
+    lambda_hjb is (the paper plots the HJB loss of PPO too)."""
+    start_step = run["global_step"] - len(batch["obs"])
     logratio = new_logprobs - batch["logprobs"]  # at each minibatch's step, as CleanRL and SB3 report them
     ratio, var_y = logratio.exp(), batch["returns"].var().item()
     sps = (run["global_step"] - run["start_step"]) / (time.time() - run["start_time"])
@@ -558,31 +606,38 @@ def log_update(run, args, agent, optimizer, batch, episodes, losses, new_logprob
     row = {"update": run["update"], "global_step": run["global_step"], "sps": f"{sps:.1f}",
            "rollout_s": f"{rollout_s:.3f}", "update_s": f"{update_s:.3f}",
            "episodic_return": float(np.mean(run["recent_returns"])) if run["recent_returns"] else float("nan"),
-           **losses, "entropy": gaussian_entropy(agent.actor_logstd).item(),
-           "approx_kl": ((ratio - 1) - logratio).mean().item(),
+           **losses, "entropy": entropy, "approx_kl": ((ratio - 1) - logratio).mean().item(),
            "clipfrac": ((ratio - 1).abs() > args.clip_coef).float().mean().item(),
            "explained_variance": float("nan") if var_y == 0 else
-           1 - (batch["returns"] - batch["values"]).var().item() / var_y,
-           "learning_rate": optimizer.param_groups[0]["lr"]}
+           1 - (batch["returns"] - batch["values"]).var().item() / var_y, "learning_rate": learning_rate}
     run["progress"].writerow([row[k] for k in PROGRESS_COLUMNS])
     run["progress_file"].flush(), run["episodes_file"].flush()
-    tags = {"learning_rate": "charts/learning_rate", "mse_u": "losses/value_loss", "mse_f": "losses/hjb_loss",
-            "mse_f_paper": "losses/hjb_loss_paper", "mse_f_consistent": "losses/hjb_loss_consistent",
-            "policy_loss": "losses/policy_loss", "entropy": "losses/entropy", "approx_kl": "losses/approx_kl",
-            "clipfrac": "losses/clipfrac", "explained_variance": "losses/explained_variance"}
+    tags = {"learning_rate": "charts/learning_rate", "mse_u": "losses/value_loss", "policy_loss": "losses/policy_loss",
+            "entropy": "losses/entropy", "approx_kl": "losses/approx_kl", "clipfrac": "losses/clipfrac",
+            "explained_variance": "losses/explained_variance"}
+    tags.update(mse_f="losses/hjb_loss", mse_f_paper="losses/hjb_loss_paper",  # HJBPPO
+                mse_f_consistent="losses/hjb_loss_consistent")  # HJBPPO
     for tag, value in {"charts/SPS": sps, **{tag: row[key] for key, tag in tags.items()}}.items():
         run["writer"].add_scalar(tag, value, run["global_step"])
     total = run["num_updates"] * len(batch["obs"])
     print(f"update {run['update']}/{run['num_updates']} | step {run['global_step']}/{total} | {sps:.0f} SPS | "
-          f"return(50) {row['episodic_return']:.2f} | mse_u {row['mse_u']:.4g} | mse_f {row['mse_f']:.4g} | left "
-          f"{time.strftime('%H:%M:%S', time.gmtime((total - run['global_step']) / max(sps, 1e-9)))}", flush=True)
-    if not all(math.isfinite(losses[k]) for k in ("mse_u", "mse_f", "policy_loss")):
-        close_files(run)
-        fail(f"a loss became non-finite at update {run['update']} (mse_u {losses['mse_u']}, mse_f {losses['mse_f']}); "
-             f"lower --lambda-hjb or --learning-rate. Logs so far are in {run['dir']}", code=1)
-    run["boundary"] = boundary_state(run)
-    if (args.checkpoint_every and run["update"] % args.checkpoint_every == 0) or run["update"] == run["num_updates"]:
-        checkpoint(run, args)
+          f"return(50) {row['episodic_return']:.2f} | mse_u {row['mse_u']:.4g} | "
+          f"mse_f {row['mse_f']:.4g} | "  # HJBPPO
+          f"left {time.strftime('%H:%M:%S', time.gmtime((total - run['global_step']) / max(sps, 1e-9)))}", flush=True)
+
+
+@contextlib.contextmanager
+def write_errors_in_one_line(run):
+    """A failed write (a full disk, a vanished directory) ends the run with one line naming the file and the cause;
+    the last checkpoint is intact, so the printed resume command works once the cause is gone."""
+    try:
+        yield
+    except OSError as e:
+        for f in (run["writer"], run["progress_file"], run["episodes_file"]):
+            with contextlib.suppress(OSError):  # their unwritten buffers fail again; closed, they stay quiet
+                f.close()
+        resume = shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run["dir"]])
+        fail(f"cannot write {e.filename or 'the logs in ' + run['dir']} ({e.strerror or e}); resume with: {resume}", 1)
 
 
 def close_files(run):
@@ -590,21 +645,21 @@ def close_files(run):
         f.close()
     if run["wandb"]:  # uploads (or, offline, closes) the mirrored scalars
         run["wandb"].finish()
-    signal.signal(signal.SIGINT, run["previous_handlers"][0])
-    signal.signal(signal.SIGTERM, run["previous_handlers"][1])
+    for signum, previous in zip((signal.SIGINT, signal.SIGTERM), run.get("previous_handlers", ())):
+        signal.signal(signum, previous)
 
 
 def close_run(run, args, agent):
     """After the last update: model.pt and the deterministic evaluation. After a signal: checkpoint and exit."""
-    if run["stop"]:
+    if run["stop"].is_set():
         checkpoint(run, args)  # still under our handler: a second signal now exits, the old checkpoint intact
         close_files(run)
         resume = shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run["dir"]])
         print(f"interrupted at update {run['update']}/{run['num_updates']}; checkpoint in {run['dir']}/checkpoint.pt"
               f"\nresume with: {resume}", file=sys.stderr)
-        raise SystemExit(128 + run["stop"]["signal"])
+        raise SystemExit(128 + run["signal"])
     if args.save_model:
-        torch.save({"format": FORMAT, "args": vars(args), "agent": agent.state_dict()}, run["dir"] + "/model.pt")
+        save_file(run["dir"] + "/model.pt", {"format": FORMAT, "args": vars(args), "agent": agent.state_dict()})
     videos = os.path.join(run["dir"], "videos") if args.capture_video else None
     result = write_eval(run["dir"], evaluate(agent, args.env_id, args.eval_episodes, args.seed, videos), args.seed)
     run["writer"].add_scalar("eval/mean_return", result["mean"], run["global_step"])
@@ -673,8 +728,7 @@ def evaluate_saved(args):
 def write_eval(run_dir, returns, seed):
     result = {"episodes": len(returns), "seed": seed, "mean": float(np.mean(returns)), "std": float(np.std(returns)),
               "min": float(np.min(returns)), "max": float(np.max(returns)), "returns": returns}
-    with open(os.path.join(run_dir, "eval.json"), "w") as f:
-        json.dump(result, f, indent=2)
+    save_file(os.path.join(run_dir, "eval.json"), json.dumps(result, indent=2).encode())
     return result
 
 

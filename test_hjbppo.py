@@ -89,22 +89,26 @@ def test_critic_input_gradient_matches_hand_derivation():
 
 
 # ----------------------------------------------------------------------------- the HJB residual, eq. (6)
+def residual(critic, x, x_next, rewards, gamma, dt):
+    """hjb_residual as ppo_hjb_loss calls it: V from a leaf x."""
+    x = x.detach().requires_grad_(True)
+    return hjbppo.hjb_residual(critic(x), x, x_next, rewards, gamma, dt)
+
+
 @pytest.mark.parametrize("form", ["paper", "consistent"])
-@pytest.mark.parametrize("output_shape", ["B", "B1"])
-def test_hjb_residual_linear_critic_by_hand(form, output_shape):
+def test_hjb_residual_linear_critic_by_hand(form):
     w, b = np.array([0.5, -1.0, 2.0]), 0.3
     critic_w = torch.tensor(w)
 
     def critic(x):  # V(x) = w . x + b, so grad_x V = w everywhere
-        v = x @ critic_w + b
-        return v[:, None] if output_shape == "B1" else v
+        return x @ critic_w + b
 
     rng = np.random.default_rng(1)
     x, x_next, r = rng.normal(size=(6, 3)), rng.normal(size=(6, 3)), rng.normal(size=6)
     gamma, dt = 0.97, 0.05
     per = 1.0 if form == "paper" else dt  # consistent: gamma and R per step, so ln(gamma) / dt and R / dt
     hand = ((x @ w + b) * math.log(gamma) + r) / per + (x_next - x) / dt @ w
-    got = hjbppo.hjb_residual(critic, torch.tensor(x), torch.tensor(x_next), torch.tensor(r), gamma, dt)[form]
+    got = residual(critic, torch.tensor(x), torch.tensor(x_next), torch.tensor(r), gamma, dt)[form]
     assert got.shape == (6,)
     np.testing.assert_allclose(got.detach().numpy(), hand, rtol=1e-12)
 
@@ -127,7 +131,7 @@ def test_hjb_residual_vanishes_at_first_order_on_known_solution(form):
     for dt in (0.1, 0.05, 0.025, 0.0125):
         x_next = x * math.exp(c * dt)
         per = 1.0 if form == "paper" else dt
-        res = hjbppo.hjb_residual(critic, x, x_next, -q * x[:, 0] ** 2 * per, math.exp(-rho * per), dt)[form]
+        res = residual(critic, x, x_next, -q * x[:, 0] ** 2 * per, math.exp(-rho * per), dt)[form]
         leading = -p * c**2 * x[:, 0] ** 2 * dt
         assert torch.allclose(res, leading, rtol=0.1, atol=1e-12)
         residuals.append(res.abs().max().item())
@@ -136,7 +140,7 @@ def test_hjb_residual_vanishes_at_first_order_on_known_solution(form):
 
 
 def mse_f_of(agent, obs, next_obs, rewards, lam):
-    return lam * hjbppo.hjb_residual(agent.value, obs, next_obs, rewards, 0.99, 0.02)["paper"].pow(2).mean()
+    return lam * residual(agent.value, obs, next_obs, rewards, 0.99, 0.02)["paper"].pow(2).mean()
 
 
 def test_mse_f_gradient_reaches_critic_only_and_matches_finite_differences():
@@ -238,7 +242,7 @@ def test_minibatch_loss_and_step_equal_plain_reference(tmp_path):
           (("obs", (5,)), ("actions", (2,)), ("advantages", ()), ("returns", ()), ("values", ()), ("rewards", ()))}
     mb["next_obs"] = mb["obs"] + 0.02 * torch.randn(B, 5, generator=g, dtype=torch.float64)
     mb["logprobs"] = -2.0 + 0.1 * torch.randn(B, generator=g, dtype=torch.float64)
-    dt = 0.02
+    dt = args.dt = 0.02
 
     # plain reference: torch.distributions, explicit formulas, autograd.grad
     dist = torch.distributions.Normal(agent.mean(mb["obs"]), agent.actor_logstd.exp())
@@ -263,10 +267,10 @@ def test_minibatch_loss_and_step_equal_plain_reference(tmp_path):
     np.testing.assert_allclose(rollout_mean, agent.mean(mb["obs"]).detach().numpy(), rtol=1e-10, atol=1e-12)
 
     params_before = {name: p.detach().clone() for name, p in agent.named_parameters()}
-    loss, parts, got_logprob = hjbppo.ppo_hjb_loss(agent, mb, args, dt)
+    loss, parts, got_logprob = hjbppo.ppo_hjb_loss(agent, mb, args)
     assert torch.allclose(got_logprob, logprob, rtol=1e-12)
     assert torch.allclose(hjbppo.gaussian_entropy(agent.actor_logstd), entropy, rtol=1e-12)
-    assert list(parts) == list(hjbppo.LOSS_COLUMNS)
+    assert set(parts) == {"mse_u", "policy_loss", "mse_f", "mse_f_paper", "mse_f_consistent"}
     for got, ref in ((loss, ref_loss), (parts["mse_u"], mse_u), (parts["mse_f"], mse_f), (parts["mse_f_paper"], mse_f),
                      (parts["mse_f_consistent"], (res_consistent**2).mean()), (parts["policy_loss"], pg)):
         assert got.item() == pytest.approx(ref.item(), rel=1e-10)
@@ -284,11 +288,11 @@ def test_minibatch_loss_and_step_equal_plain_reference(tmp_path):
                                   {"params": list(plain.critic.parameters()), "lr": 3e-4}], eps=1e-5, foreach=False)
     for _ in range(3):
         fast_opt.zero_grad(set_to_none=False)
-        hjbppo.ppo_hjb_loss(agent, mb, args, dt)[0].backward()
+        hjbppo.ppo_hjb_loss(agent, mb, args)[0].backward()
         torch.nn.utils.clip_grad_norm_(flat_params, 0.5, foreach=True)
         fast_opt.step()
         plain_opt.zero_grad()
-        hjbppo.ppo_hjb_loss(plain, mb, args, dt)[0].backward()
+        hjbppo.ppo_hjb_loss(plain, mb, args)[0].backward()
         torch.nn.utils.clip_grad_norm_(list(plain.parameters()), 0.5, foreach=False)
         plain_opt.step()
     for (name, a), b in zip(agent.named_parameters(), plain.parameters()):
@@ -311,8 +315,7 @@ def test_update_running_moments_matches_numpy():
 # ----------------------------------------------------------------------------- environment
 def test_stored_next_obs_at_truncation_is_the_final_obs():
     args = hjbppo.parse_args(["--env-id", "Reacher-v4", "--num-envs", "2"])
-    envs, dt = hjbppo.make_envs(args)
-    assert dt == pytest.approx(0.02)
+    envs = hjbppo.make_envs(args)
     refs = [gym.make("Reacher-v4") for _ in range(2)]
     obs, _ = envs.reset(seed=7)
     ref_obs = [r.reset(seed=7 + i)[0] for i, r in enumerate(refs)]
@@ -444,7 +447,7 @@ def test_bad_machine_one_line_error_exit_2_nothing_written(tmp_path, capsys, mon
     for argv, message in ((["--run-dir", str(tmp_path / "a_file" / "runs")], "cannot be created"),
                           (["--track", "--run-dir", str(tmp_path / "runs")], "pip install wandb")):
         with pytest.raises(SystemExit) as exc:
-            hjbppo.parse_args(argv)
+            hjbppo.train(hjbppo.parse_args(argv))
         err = capsys.readouterr().err.strip().splitlines()
         assert exc.value.code == 2 and len(err) == 1 and message in err[0], err
     proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), "--capture-video", "--run-dir",
@@ -644,7 +647,8 @@ def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
     args = hjbppo.parse_args(["--env-id", "HalfCheetah-v4", "--lambda-hjb", "0", "--seed", str(seed)])
     model = PPO("MlpPolicy", make_vec_env("HalfCheetah-v4", n_envs=1, seed=seed), seed=seed, device="cpu")
     policy = model.policy
-    envs, dt = hjbppo.make_envs(args)
+    envs = hjbppo.make_envs(args)
+    args.dt = 0.05
     agent = hjbppo.Agent(17, 6)
     with torch.no_grad():  # SB3's initial weights into hjbppo's agent
         for name, theirs in sb3_linears(policy).items():
@@ -682,7 +686,7 @@ def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
     batch = hjbppo.compute_advantages(agent, rollout, args)
     with torch.no_grad():
         v_final = agent.value(torch.from_numpy(rollout["next_obs"][:, 0])).numpy()  # before the update changes V
-    hjbppo.update_networks(agent, optimizer, batch, perms, args, dt)
+    hjbppo.update_networks(agent, optimizer, batch, perms, args)
 
     trunc = rollout["truncations"][:, 0]
     assert trunc.sum() == 2 and not rollout["terminations"].any() and [e[0] for e in episodes] == [1000, 2000]
@@ -744,8 +748,8 @@ def test_four_training_iterations_equal_stable_baselines3_learn(tmp_path, monkey
     collect, update, make_optimizer = hjbppo.collect_rollout, hjbppo.update_networks, hjbppo.make_optimizer
     monkeypatch.setattr(hjbppo, "collect_rollout", lambda envs, agent, obs, eps, stop=None: (
         drawn["eps"].append(eps.clone()), collect(envs, agent, obs, eps, stop))[1])
-    monkeypatch.setattr(hjbppo, "update_networks", lambda agent, optimizer, batch, perms, args, dt: (
-        drawn["perms"].extend(perms), update(agent, optimizer, batch, perms, args, dt))[1])
+    monkeypatch.setattr(hjbppo, "update_networks", lambda agent, optimizer, batch, perms, args: (
+        drawn["perms"].extend(perms), update(agent, optimizer, batch, perms, args))[1])
     monkeypatch.setattr(hjbppo, "make_optimizer", lambda agent, args: (
         drawn.update(initial={k: v.clone() for k, v in agent.state_dict().items()}), make_optimizer(agent, args))[1])
     run_dir = hjbppo.train(hjbppo.parse_args(["--env-id", "Reacher-v4", "--lambda-hjb", "0", "--seed", str(seed),

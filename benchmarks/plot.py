@@ -27,12 +27,17 @@ STYLE = {"ppo": dict(color="tab:red", ls="--", label="PPO (lambda 0)"),
          "hjbppo": dict(color="tab:blue", ls="-", label="HJBPPO (eq. 6 as printed)"),
          "hjbppo-consistent": dict(color="tab:green", ls="-", label="HJBPPO, consistent form"),
          "sb3-ppo": dict(color="grey", ls="-", label="SB3 PPO (anchor)")}
-# The paper's claim per task and the metric that tests it: "significant improvement" is the final return,
-# "faster convergence" the area under the learning curve.
+# The paper's claim per task and the metric that tests it: "significant" and "slight improvement" the final return,
+# "faster convergence" the area under the learning curve, "equal performance" the final return under an
+# equivalence rule (verdict()).
 CLAIMS = {"HalfCheetah-v4": ("significant improvement", "final"), "Ant-v4": ("significant improvement", "final"),
           "Reacher-v4": ("faster convergence and stability", "auc"),
           "Swimmer-v4": ("faster convergence and stability", "auc"),
-          "InvertedDoublePendulum-v4": ("faster convergence and stability", "auc")}
+          "InvertedDoublePendulum-v4": ("faster convergence and stability", "auc"),
+          "HumanoidStandup-v4": ("slight improvement", "final"), "Hopper-v4": ("slight improvement", "final"),
+          "Walker2d-v4": ("slight improvement", "final"), "Humanoid-v4": ("equal performance", "final"),
+          "InvertedPendulum-v4": ("equal performance", "final")}
+EQUIVALENCE = (0.25, 0.75)  # "equal performance" is supported where the CI of P(X > PPO) lies inside this band
 REPS, CI = 2000, 0.95
 LAST_STEPS = 100_000  # "final return": the mean episodic return over the last 100k training steps
 
@@ -45,8 +50,9 @@ def read_csv(path):
 
 def load(results):
     """{(task, variant): [run, ...]} of finished runs, and the study's runs that have not finished, in its order."""
-    runs, missing = {}, [run for run in grid(study_args([])) if not os.path.exists(
-        os.path.join(results, run[0], run[1], f"seed{run[2]}", "eval.json"))]
+    runs, missing = {}, [(task, variant, seed) for task, variant, seeds in grid(study_args(["--results", results]))
+                         for seed in seeds if not os.path.exists(os.path.join(results, task, variant, f"seed{seed}",
+                                                                              "eval.json"))]
     for task in TASKS:
         for variant in VARIANTS:
             base = os.path.join(results, task, variant)
@@ -91,11 +97,14 @@ MIN_SEEDS = 3  # below this a bootstrap over seeds is degenerate (one seed: a ze
 PLANNED_SEEDS = len(study_args([]).seeds)  # the study's seeds; a firm verdict before all of them is interim
 
 
-def verdict(lo, hi, n, anchor=False):
+def verdict(lo, hi, n, anchor=False, equivalence=False):
     if n < MIN_SEEDS:
         return f"too few seeds ({n}) for a verdict"
     if anchor:  # the SB3 row asks whether the two PPOs differ at all
         word = "hjbppo's PPO higher" if lo > 0.5 else "SB3 higher" if hi < 0.5 else None
+    elif equivalence:  # "equal performance": the CI inside the band supports it, one that excludes 0.5 contradicts it
+        word = "supported" if EQUIVALENCE[0] <= lo and hi <= EQUIVALENCE[1] else \
+            "contradicted" if lo > 0.5 or hi < 0.5 else None
     else:
         word = "supported" if lo > 0.5 else "contradicted" if hi < 0.5 else None
     if word is None:
@@ -149,7 +158,9 @@ def table(runs, missing):
            "anchor rows the same rule says which PPO scores higher, or that they are indistinguishable. No verdict below "
            f"{MIN_SEEDS} seeds per arm, and one below the study's {PLANNED_SEEDS} is interim: with 3 seeds per arm, all "
            "three of one arm below all three of the other happens by chance 1 time in 20 where the arms do not differ "
-           "(and again 1 in 20 the other way round), and gives a zero-width CI.", "",
+           "(and again 1 in 20 the other way round), and gives a zero-width CI. For \"equal performance\" the claim is "
+           f"*supported* where the CI lies inside [{EQUIVALENCE[0]}, {EQUIVALENCE[1]}], *contradicted* where it "
+           "excludes 0.5 without lying inside it, otherwise inconclusive.", "",
            "| task | paper's claim | metric | comparison | P(X > Y) [95% CI] | verdict |", "|---|---|---|---|---|---|"]
     pairs = [(t, x, "ppo", *CLAIMS[t]) for t in TASKS for x in ("hjbppo", "hjbppo-consistent")]
     pairs += [(t, "ppo", "sb3-ppo", "hjbppo's PPO is SB3's PPO", m) for t in SB3_TASKS for m in ("final", "auc")]
@@ -158,7 +169,7 @@ def table(runs, missing):
             p, (lo, hi) = poi(np.array([[g[metric]] for g in s[task, x]]), np.array([[g[metric]] for g in s[task, y]]))
             n = min(len(s[task, x]), len(s[task, y]))
             out.append(f"| {task} | {claim} | {metric} | {x} > {y} | {p:.2f} [{lo:.2f}, {hi:.2f}] | "
-                       f"{verdict(lo, hi, n, anchor=y == 'sb3-ppo')} |")
+                       f"{verdict(lo, hi, n, anchor=y == 'sb3-ppo', equivalence=claim == 'equal performance')} |")
     out += ["", "## IQM of normalised scores across tasks", "",
             "Normalised score = (score - initial-policy score) / (PPO's mean final score - initial-policy score), per "
             "task (PPO = 1; the initial-policy score is the mean first-update return of all runs of the task). "

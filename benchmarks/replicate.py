@@ -7,11 +7,13 @@ Variants: ppo (--lambda-hjb 0), hjbppo (Table 2 lambda, eq. (6) as printed), hjb
 --hjb-form consistent), and sb3-ppo (Stable-Baselines3's PPO with its defaults, benchmarks/sb3_ppo.py; run only
 on --sb3-tasks, as an anchor for "--lambda-hjb 0 is the paper's PPO").
 
-Each run is its own process with one torch thread, writing results/<task>/<variant>/seed<k>/. Running the same
-command again continues: a run with eval.json is done and skipped, one with a checkpoint resumes (hjbppo
-checkpoints every --checkpoint-every updates, 10 by default), anything else starts over (an sb3-ppo run always
-does: it has no resume).
-A failed run is reported with its last line and the sweep goes on; the exit status is 1 if any run failed.
+Engines: `--engine batched` (the default) trains the seeds of one (task, variant) together, in batches of up to
+--batch-seeds, through benchmarks/batched.py (seed k of a batch equals `hjbppo.py --seed k` up to float rounding);
+`--engine hjbppo` runs each seed as its own hjbppo.py process. Either way a job is one process with one torch thread,
+writing results/<task>/<variant>/seed<k>/. Running the same command again continues: a seed with eval.json is done
+and skipped, a batch or run with a checkpoint resumes (every --checkpoint-every updates, 10 by default), anything
+else starts over. An sb3-ppo run is one seed per job; it has no resume and starts over.
+A failed job is reported with its last line and the sweep goes on; the exit status is 1 if any job failed.
 """
 import argparse
 import concurrent.futures
@@ -23,7 +25,8 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
-TASKS = ("HalfCheetah-v4", "Ant-v4", "Reacher-v4", "Swimmer-v4", "InvertedDoublePendulum-v4")
+TASKS = ("HalfCheetah-v4", "Ant-v4", "Reacher-v4", "Swimmer-v4", "InvertedDoublePendulum-v4", "Humanoid-v4",
+         "HumanoidStandup-v4", "InvertedPendulum-v4", "Hopper-v4", "Walker2d-v4")  # the paper's ten
 VARIANT_FLAGS = {"ppo": ["--lambda-hjb", "0"], "hjbppo": [], "hjbppo-consistent": ["--hjb-form", "consistent"]}
 VARIANTS = (*VARIANT_FLAGS, "sb3-ppo")
 SB3_TASKS = ("HalfCheetah-v4", "Reacher-v4")
@@ -33,12 +36,14 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=list(TASKS))
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    p.add_argument("--variants", nargs="+", default=list(VARIANT_FLAGS), choices=VARIANTS)
     p.add_argument("--sb3-tasks", nargs="*", default=list(SB3_TASKS), help="the tasks sb3-ppo runs on")
-    p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3, 4, 5])
+    p.add_argument("--seeds", nargs="+", type=int, default=list(range(1, 11)))
     p.add_argument("--total-timesteps", type=int, default=1_000_000)
     p.add_argument("--results", default="results", help="where the runs go (relative: to the current directory)")
     p.add_argument("--checkpoint-every", type=int, default=10, help="hjbppo updates between checkpoints")
+    p.add_argument("--engine", choices=("batched", "hjbppo"), default="batched", help="batched: benchmarks/batched.py")
+    p.add_argument("--batch-seeds", type=int, default=8, help="batched: the most seeds one job trains together")
     p.add_argument("--launcher", choices=("local", "slurm"), default="local")
     p.add_argument("--workers", type=int, default=os.cpu_count(), help="local: runs at a time")
     p.add_argument("--partition", default=None, help="slurm: partition (None: the cluster's default)")
@@ -47,57 +52,94 @@ def parse_args(argv=None):
     p.add_argument("--mem-gb", type=float, default=2, help="slurm: memory per run, GB")
     p.add_argument("--array-parallelism", type=int, default=64, help="slurm: runs of the array at a time")
     args = p.parse_args(argv)
-    if args.workers < 1 or args.total_timesteps < 2048 or args.checkpoint_every < 1:
-        p.error("--workers and --checkpoint-every must be >= 1, --total-timesteps >= 2048 (one rollout)")
+    if args.workers < 1 or args.total_timesteps < 2048 or args.checkpoint_every < 1 or args.batch_seeds < 1:
+        p.error("--workers, --batch-seeds and --checkpoint-every must be >= 1, --total-timesteps >= 2048 (one rollout)")
     return args
 
 
 def grid(args):
-    """Seed-major order, so that a partial sweep covers every (task, variant) with its first seeds."""
-    return [(task, variant, seed) for seed in args.seeds for task in args.tasks for variant in args.variants
-            if variant != "sb3-ppo" or task in args.sb3_tasks]
+    """The jobs, as (task, variant, seeds). One seed each (seed-major order, so that a partial sweep covers every
+    (task, variant) with its first seeds), except with --engine batched, where each (task, variant)'s seeds form
+    near-equal batches of at most --batch-seeds, fixed by --seeds alone; a batch lists only its unfinished seeds
+    (those without eval.json), so what is done is never redone."""
+    cells = [(task, variant) for task in args.tasks for variant in args.variants
+             if variant != "sb3-ppo" or task in args.sb3_tasks]
+    if args.engine == "hjbppo":
+        return [(task, variant, [seed]) for seed in args.seeds for task, variant in cells]
+    jobs = [(task, variant, [seed]) for seed in args.seeds for task, variant in cells if variant == "sb3-ppo"]
+    n = -(-len(args.seeds) // args.batch_seeds)  # batches per cell; each cell's first batch comes first
+    for i in range(n):
+        for task, variant in (c for c in cells if c[1] != "sb3-ppo"):
+            chunk = args.seeds[i * len(args.seeds) // n:(i + 1) * len(args.seeds) // n]
+            todo = [s for s in chunk if not finished(args.results, task, variant, s)]
+            jobs += [(task, variant, todo)] if todo else [(task, variant, chunk)]
+    return jobs
+
+
+def finished(results, task, variant, seed):
+    return os.path.exists(os.path.join(run_dir_of(results, task, variant, seed), "eval.json"))
 
 
 def run_dir_of(results, task, variant, seed):
     return os.path.join(results, task, variant, f"seed{seed}")
 
 
-def run_one(task, variant, seed, total_timesteps, results, checkpoint_every=10):
-    """Finish one run (skip, resume or start it); return (status, seconds, last line). Runs on a worker or a node."""
-    run_dir = run_dir_of(results, task, variant, seed)
-    if os.path.exists(os.path.join(run_dir, "eval.json")):
+def run_one(task, variant, seeds, total_timesteps, results, checkpoint_every=10, engine="batched"):
+    """Finish one job (skip, resume or start it); return (status, seconds, last line). Runs on a worker or a node."""
+    if all(finished(results, task, variant, s) for s in seeds):
         return "skipped", 0.0, "already finished"
-    if variant == "sb3-ppo":
+    run_dir = run_dir_of(results, task, variant, seeds[0])
+    if variant != "sb3-ppo" and engine == "batched":
+        cell = os.path.dirname(run_dir)
+        if not os.path.exists(batched_checkpoint(cell, seeds)):  # killed before its first checkpoint: over again
+            for s in seeds:
+                shutil.rmtree(run_dir_of(results, task, variant, s), ignore_errors=True)
+        cmd = [os.path.join(HERE, "batched.py"), "--seeds", *map(str, seeds), "--run-dir", cell, "--env-id", task,
+               *VARIANT_FLAGS[variant], "--total-timesteps", str(total_timesteps), "--torch-threads", "1",
+               "--checkpoint-every", str(checkpoint_every)]
+    elif variant == "sb3-ppo":
         shutil.rmtree(run_dir, ignore_errors=True)
-        cmd = [os.path.join(HERE, "sb3_ppo.py"), "--env-id", task, "--seed", str(seed),
+        cmd = [os.path.join(HERE, "sb3_ppo.py"), "--env-id", task, "--seed", str(seeds[0]),
                "--total-timesteps", str(total_timesteps), "--run-dir", run_dir]
     elif os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
         cmd = [os.path.join(ROOT, "hjbppo.py"), "--resume", run_dir, "--total-timesteps", str(total_timesteps)]
     else:
         shutil.rmtree(run_dir, ignore_errors=True)  # a run killed before its first checkpoint starts over
-        cmd = [os.path.join(ROOT, "hjbppo.py"), "--env-id", task, *VARIANT_FLAGS[variant], "--seed", str(seed),
+        cmd = [os.path.join(ROOT, "hjbppo.py"), "--env-id", task, *VARIANT_FLAGS[variant], "--seed", str(seeds[0]),
                "--total-timesteps", str(total_timesteps), "--run-dir", os.path.dirname(run_dir),
                "--run-name", os.path.basename(run_dir), "--torch-threads", "1", "--checkpoint-every", str(checkpoint_every)]
     t0 = time.time()
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
     proc = subprocess.run([sys.executable, *cmd], capture_output=True, text=True, env=env, check=False)
     lines = (proc.stdout + proc.stderr).strip().splitlines() or ["(no output)"]
-    ok = proc.returncode == 0 and os.path.exists(os.path.join(run_dir, "eval.json"))
+    ok = proc.returncode == 0 and all(finished(results, task, variant, s) for s in seeds)
     return ("done" if ok else f"failed (exit {proc.returncode})"), time.time() - t0, lines[-1]
+
+
+def batched_checkpoint(cell, seeds):
+    sys.path.insert(0, HERE)
+    import batched
+
+    return batched.checkpoint_path(cell, seeds)
+
+
+def job_name(task, variant, seeds):
+    return f"{task}/{variant}/seed{seeds[0]}" if len(seeds) == 1 else \
+        f"{task}/{variant}/seeds {' '.join(map(str, seeds))}"
 
 
 def report(results_iter, total):
     """A line per finished run: runs done / total, failures, estimated time left. Returns the failures."""
     failures, durations, done, start = [], [], 0, time.time()
-    for (task, variant, seed), (status, seconds, last) in results_iter:
+    for job, (status, seconds, last) in results_iter:
         done += 1
         if status.startswith("failed"):
-            failures.append(f"{task}/{variant}/seed{seed}: {status}: {last}")
+            failures.append(f"{job_name(*job)}: {status}: {last}")
         if status != "skipped":
             durations.append(seconds)
         rate = durations and (time.time() - start) / len(durations)  # wall seconds per run, all workers together
         left = f"{(total - done) * rate / 3600:.1f} h left" if durations else "time left unknown"
-        print(f"[{done}/{total}] {task}/{variant}/seed{seed}: {status} in {seconds / 60:.1f} min | "
+        print(f"[{done}/{total}] {job_name(*job)}: {status} in {seconds / 60:.1f} min | "
               f"failures {len(failures)} | {left}" + (f"\n    {last}" if status.startswith("failed") else ""),
               flush=True)
     return failures
@@ -105,8 +147,8 @@ def report(results_iter, total):
 
 def run_local(runs, args):
     with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:  # threads: each run is a subprocess
-        futures = {pool.submit(run_one, *run, args.total_timesteps, args.results, args.checkpoint_every): run
-                   for run in runs}
+        futures = {pool.submit(run_one, *run, args.total_timesteps, args.results, args.checkpoint_every, args.engine):
+                   run for run in runs}
         return report(((futures[f], f.result()) for f in concurrent.futures.as_completed(futures)), len(runs))
 
 
@@ -120,7 +162,7 @@ def run_slurm(runs, args):
     tasks, variants, seeds = zip(*runs)
     n = len(runs)
     jobs = executor.map_array(run_one, tasks, variants, seeds, [args.total_timesteps] * n, [args.results] * n,
-                              [args.checkpoint_every] * n)
+                              [args.checkpoint_every] * n, [args.engine] * n)
     print(f"submitted {n} runs as SLURM job array {jobs[0].job_id.split('_')[0]}", flush=True)
 
     def finished():
@@ -140,9 +182,10 @@ def run_slurm(runs, args):
 def main(argv=None):
     args = parse_args(argv)
     runs = grid(args)
-    print(f"{len(runs)} runs of {args.total_timesteps} steps into {args.results} ({args.launcher})", flush=True)
+    print(f"{len(runs)} jobs ({sum(len(r[2]) for r in runs)} runs) of {args.total_timesteps} steps into "
+          f"{args.results} ({args.launcher}, engine {args.engine})", flush=True)
     failures = (run_local if args.launcher == "local" else run_slurm)(runs, args)
-    print(f"finished: {len(runs) - len(failures)}/{len(runs)} runs complete, {len(failures)} failed")
+    print(f"finished: {len(runs) - len(failures)}/{len(runs)} jobs complete, {len(failures)} failed")
     for line in failures:
         print("  " + line)
     return 1 if failures else 0

@@ -58,7 +58,7 @@ def slurm_available():
 def test_slurm_launcher_gives_the_local_launchers_results(local_results, tmp_path):
     proc = sweep(*TINY, "--results", str(tmp_path), "--launcher", "slurm", "--time-min", "10", timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "SLURM job array" in proc.stdout and "2/2 runs complete" in proc.stdout
+    assert "SLURM job array" in proc.stdout and "2/2 jobs complete" in proc.stdout
     for variant in ("ppo", "hjbppo"):
         assert run_files(str(tmp_path), "Reacher-v4", variant, 1) == run_files(local_results, "Reacher-v4", variant, 1)
 
@@ -78,7 +78,7 @@ def test_killed_sweep_rerun_finishes_every_run_once(tmp_path):
     assert not any((p.parent / "eval.json").exists() for p in progress), "the kill came too late to test anything"
     rerun = sweep(*argv, timeout=600)
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr
-    assert "2/2 runs complete, 0 failed" in rerun.stdout
+    assert "2/2 jobs complete, 0 failed" in rerun.stdout
     for p in progress:
         assert [int(r["update"]) for r in read_csv(p)] == list(range(1, 9))  # every update once
         steps = [int(r["global_step"]) for r in read_csv(p.parent / "episodes.csv")]
@@ -94,7 +94,7 @@ def test_a_failing_run_is_reported_and_the_sweep_goes_on(tmp_path):
     (blocker / "seed1").write_text("a file where the run directory should go")
     proc = sweep(*TINY, "--results", str(tmp_path), timeout=300)
     assert proc.returncode == 1
-    assert "Reacher-v4/hjbppo/seed1: failed" in proc.stdout and "1/2 runs complete, 1 failed" in proc.stdout
+    assert "Reacher-v4/hjbppo/seed1: failed" in proc.stdout and "1/2 jobs complete, 1 failed" in proc.stdout
     assert (tmp_path / "Reacher-v4" / "ppo" / "seed1" / "eval.json").exists()
 
 
@@ -119,13 +119,18 @@ def test_probability_of_improvement_and_verdicts():
     p, (lo, hi) = plot.poi(x, y)
     assert p == pytest.approx(by_hand) and lo <= p <= hi
     assert plot.poi(y + 100, y)[1][0] > 0.5 and plot.poi(y - 100, y)[1][1] < 0.5  # disjoint samples
-    assert plot.verdict(0.6, 0.9, 5) == "supported" and plot.verdict(0.1, 0.4, 5) == "contradicted"
-    assert plot.verdict(0.3, 0.8, 5) == "inconclusive at 5 seeds"
-    assert plot.verdict(0.3, 0.8, 5, anchor=True) == "indistinguishable at 5 seeds"
+    assert plot.verdict(0.6, 0.9, 10) == "supported" and plot.verdict(0.1, 0.4, 10) == "contradicted"
+    assert plot.verdict(0.3, 0.8, 10) == "inconclusive at 10 seeds"
+    assert plot.verdict(0.3, 0.8, 10, anchor=True) == "indistinguishable at 10 seeds"
     assert plot.verdict(0.0, 0.0, 1) == "too few seeds (1) for a verdict"
-    assert plot.verdict(0.0, 0.4, 3) == "contradicted (interim: 3 of 5 seeds)"
-    assert plot.verdict(0.6, 1.0, 4, anchor=True) == "hjbppo's PPO higher (interim: 4 of 5 seeds)"
+    assert plot.verdict(0.0, 0.4, 3) == "contradicted (interim: 3 of 10 seeds)"
+    assert plot.verdict(0.6, 1.0, 4, anchor=True) == "hjbppo's PPO higher (interim: 4 of 10 seeds)"
     assert plot.verdict(0.3, 0.8, 3) == "inconclusive at 3 seeds"
+    # "equal performance": inside [0.25, 0.75] supports, excluding 0.5 contradicts, straddling 0.25 or 0.75 is open
+    assert plot.verdict(0.3, 0.7, 10, equivalence=True) == "supported"
+    assert plot.verdict(0.55, 0.7, 10, equivalence=True) == "supported"  # a difference, but inside the band
+    assert plot.verdict(0.55, 0.8, 10, equivalence=True) == "contradicted"
+    assert plot.verdict(0.2, 0.7, 10, equivalence=True) == "inconclusive at 10 seeds"
 
 
 def test_bootstrap_cis_do_not_depend_on_numpys_global_state():
