@@ -401,7 +401,33 @@ def test_anneal_lr_is_linear_to_zero_and_num_envs_multiplies_the_batch(tmp_path)
     assert len(episodes) == 2 * (1024 // 2 // 50)  # each env finishes a 50-step Reacher episode every 50 steps
 
 
-def test_lambda_zero_is_ppo_whose_hjb_term_gives_no_gradient(tmp_path):
+def test_deleting_the_hjbppo_lines_leaves_the_ppo_that_lambda_zero_runs(tmp_path):
+    """The HJBPPO tags are the exact diff: hjbppo.py less every line holding "# HJBPPO" is a PPO with no trace of the
+    HJB term, and its fixed-seed run equals `hjbppo.py --lambda-hjb 0` in every column both log and in episodes.csv."""
+    import ast
+
+    lines = open_text(HERE, "hjbppo.py").splitlines(keepends=True)
+    ppo = "".join(line for line in lines if "# HJBPPO" not in line)
+    assert len(lines) - len(ppo.splitlines()) > 40
+    names = {n.id for n in ast.walk(ast.parse(ppo)) if isinstance(n, ast.Name)} | {
+        n.attr for n in ast.walk(ast.parse(ppo)) if isinstance(n, ast.Attribute)}
+    assert not names & {"dt", "lambda_hjb", "hjb_form", "hjb_residual", "PAPER_LAMBDA_HJB"}, names
+    (tmp_path / "ppo.py").write_text(ppo)
+    argv = ["--env-id", "Reacher-v4", "--total-timesteps", "3072", "--num-steps", "1024", "--eval-episodes", "2",
+            "--run-dir", str(tmp_path)]
+    for script, name, extra in (("ppo.py", "stripped", []), (os.path.join(HERE, "hjbppo.py"), "ref",
+                                                             ["--lambda-hjb", "0"])):
+        proc = subprocess.run([sys.executable, str(tmp_path / script), *argv, "--run-name", name, *extra],
+                              capture_output=True, text=True, check=False)
+        assert proc.returncode == 0, proc.stderr
+    stripped, ref = (progress_without_timing(tmp_path / name) for name in ("stripped", "ref"))
+    assert set(ref[0]) - set(stripped[0]) == {"mse_f", "mse_f_paper", "mse_f_consistent"}
+    assert [{k: r[k] for k in s} for r in ref] == stripped and len(stripped) == 3
+    for name in ("episodes.csv", "eval.json"):
+        assert open_text(tmp_path, "stripped", name) == open_text(tmp_path, "ref", name)
+
+
+def test_at_lambda_zero_training_does_not_depend_on_dt(tmp_path):
     """lambda = 0 and a huge mse_f-only difference (dt) leave training unchanged: MSE_f is only logged."""
     dirs = [hjbppo.train(run_args(tmp_path / dt, "--total-timesteps", "256", "--lambda-hjb", "0", "--dt", dt))
             for dt in ("0.02", "0.0001")]

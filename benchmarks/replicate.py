@@ -43,7 +43,7 @@ def parse_args(argv=None):
     p.add_argument("--results", default="results", help="where the runs go (relative: to the current directory)")
     p.add_argument("--checkpoint-every", type=int, default=10, help="hjbppo updates between checkpoints")
     p.add_argument("--engine", choices=("batched", "hjbppo"), default="batched", help="batched: benchmarks/batched.py")
-    p.add_argument("--batch-seeds", type=int, default=8, help="batched: the most seeds one job trains together")
+    p.add_argument("--batch-seeds", type=int, default=16, help="batched: the most seeds one job trains together")
     p.add_argument("--launcher", choices=("local", "slurm"), default="local")
     p.add_argument("--workers", type=int, default=os.cpu_count(), help="local: runs at a time")
     p.add_argument("--partition", default=None, help="slurm: partition (None: the cluster's default)")

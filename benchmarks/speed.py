@@ -1,6 +1,7 @@
 """Side-by-side speed benchmark: env-only ceiling, hjbppo (lambda 0 and the paper's lambda), SB3 PPO.
 
     python benchmarks/speed.py [--env-id Reacher-v4] [--steps 20480] [--repeats 3]
+    python benchmarks/speed.py --batched 1 4 8 16 [--env-id HalfCheetah-v4] [--steps 20480]  # the seed-batched engine
 
 Every measurement runs in its own subprocess, one after another (never two at once), with one torch
 thread, the same env, step budget and seed. Rounds are interleaved (env, hjbppo 0, hjbppo lambda, SB3,
@@ -48,6 +49,56 @@ def worker_hjbppo(env_id, steps, seed, lambda_hjb):
     last = rows[-1]
     return {"wall_s": int(last["global_step"]) / float(last["sps"]),  # the training loop, logging included
             "rollout_s": sum(float(r["rollout_s"]) for r in rows), "update_s": sum(float(r["update_s"]) for r in rows)}
+
+
+def worker_batched(env_id, steps, seeds):
+    """K seeds through benchmarks/batched.py. Per-seed cost: its logged rollout_s + update_s, which are the batch's
+    times divided by K (hjbppo.py's are compared on the same columns)."""
+    sys.path.insert(0, HERE)
+    import batched
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ours, seed_args = batched.parse_args(["--seeds", *map(str, range(1, seeds + 1)), "--run-dir", tmp, "--env-id",
+                                              env_id, "--total-timesteps", str(steps), "--eval-episodes", "1",
+                                              "--no-save-model", "--checkpoint-every", "0"])
+        dirs = batched.train(ours, seed_args)
+        with open(os.path.join(dirs[0], "progress.csv")) as f:
+            rows = list(csv.DictReader(f))
+    rollout, update = sum(float(r["rollout_s"]) for r in rows), sum(float(r["update_s"]) for r in rows)
+    return {"wall_s": rollout + update, "rollout_s": rollout, "update_s": update}
+
+
+def batched_table(args):
+    """Per-seed training time of the batched engine at each K against one hjbppo.py run (the paper's lambda), all
+    measured in turn in this one invocation, and the env-only ceiling."""
+    sys.path.insert(0, ROOT)
+    from hjbppo import PAPER_LAMBDA_HJB
+
+    programs = [("env-only (random actions)", "env", ()),
+                ("hjbppo.py (one seed)", "hjbppo", ("--lambda-hjb", str(PAPER_LAMBDA_HJB[args.env_id])))]
+    programs += [(f"batched.py K={k}", "batched", ("--seeds", str(k))) for k in args.batched]
+    runs = {name: [] for name, _, _ in programs}
+    for r in range(args.repeats):
+        for name, kind, extra in programs:
+            runs[name].append(measure(kind, args, extra))
+            print(f"round {r + 1}/{args.repeats}: {name}: {runs[name][-1]['wall_s']:.1f} s per seed", file=sys.stderr,
+                  flush=True)
+    table = {name: {k: statistics.median(x[k] for x in res) for k in ("rollout_s", "update_s")}
+             for name, res in runs.items()}
+    for row in table.values():  # training time: rollouts and updates (hjbppo.py's wall_s adds its logging)
+        row["wall_s"] = row["rollout_s"] + row["update_s"]
+    base = table["hjbppo.py (one seed)"]["wall_s"]
+    print(f"\n{args.env_id}, {args.steps} steps per seed, paper lambda, median of {args.repeats}, 1 torch thread")
+    print("| program | s per seed | rollout s | update s | speed-up per seed |\n|---|---|---|---|---|")
+    for name, row in table.items():
+        row["speedup"] = base / row["wall_s"]
+        print(f"| {name} | {row['wall_s']:.2f} | {row['rollout_s']:.2f} | {row['update_s']:.2f} | "
+              f"{row['speedup']:.2f}x |")
+    out = args.out or os.path.join(HERE, "results", f"speed_batched_{args.env_id}.json")
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    with open(out, "w") as f:
+        json.dump({"env_id": args.env_id, "steps": args.steps, "repeats": args.repeats, "table": table}, f, indent=2)
+    print(f"written to {out}")
 
 
 def worker_sb3(env_id, steps, seed):
@@ -101,7 +152,10 @@ def main():
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--lambda-hjb", type=float, default=None, help="default: the paper's value for --env-id")
     p.add_argument("--out", default=None, help="JSON path (default: benchmarks/results/speed_<env>.json)")
+    p.add_argument("--batched", type=int, nargs="+", default=None, metavar="K",
+                   help="time the seed-batched engine at these K against one hjbppo.py run")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--seeds", type=int, default=1, help=argparse.SUPPRESS)
     args = p.parse_args()
 
     if args.worker:
@@ -112,10 +166,14 @@ def main():
             result = worker_env(args.env_id, args.steps, args.seed)
         elif args.worker == "hjbppo":
             result = worker_hjbppo(args.env_id, args.steps, args.seed, args.lambda_hjb)
+        elif args.worker == "batched":
+            result = worker_batched(args.env_id, args.steps, args.seeds)
         else:
             result = worker_sb3(args.env_id, args.steps, args.seed)
         print(json.dumps(result))
         return
+    if args.batched:
+        return batched_table(args)
 
     sys.path.insert(0, ROOT)
     from hjbppo import PAPER_LAMBDA_HJB
