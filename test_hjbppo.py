@@ -422,7 +422,7 @@ def test_deleting_the_hjbppo_lines_leaves_the_ppo_that_lambda_zero_runs(tmp_path
         assert proc.returncode == 0, proc.stderr
     stripped, ref = (progress_without_timing(tmp_path / name) for name in ("stripped", "ref"))
     assert set(ref[0]) - set(stripped[0]) == {"mse_f", "mse_f_paper", "mse_f_consistent"}
-    assert [{k: r[k] for k in s} for r in ref] == stripped and len(stripped) == 3
+    assert [{k: r[k] for k in stripped[0]} for r in ref] == stripped and len(stripped) == 3
     for name in ("episodes.csv", "eval.json"):
         assert open_text(tmp_path, "stripped", name) == open_text(tmp_path, "ref", name)
 
@@ -450,6 +450,9 @@ BAD_INPUTS = [
     (["--num-steps", "0"], "--num-steps must be positive"),
     (["--total-timesteps", "-5"], "--total-timesteps"),
     (["--dt", "0"], "--dt must be positive"),
+    (["--seed", "-1"], "--seed must lie in [0, "),
+    (["--seed", str(2**32 - 1)], "--seed must lie in [0, "),
+    (["--vf-coef", "-1"], "--vf-coef must be >= 0"),
     (["--device", "foo"], "--device foo is not usable here"),
     pytest.param(["--device", "cuda"], "--device cuda is not usable here",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this torch has CUDA: cuda is usable")),
@@ -576,6 +579,49 @@ def test_second_signal_exits_at_once_and_keeps_the_previous_checkpoint(tmp_path)
     assert len(read_csv(run_dir / "progress.csv")) == 1  # update 2 was cut short, not finished
     ckpt = hjbppo.load_file(str(run_dir), need="checkpoint")  # the previous checkpoint, intact
     assert ckpt["update"] == 1 and ckpt["global_step"] == 1024
+
+
+AS_ROOT = pytest.mark.skipif(os.geteuid() != 0, reason="mounting a tmpfs and mkdir under /proc need root")
+
+
+@AS_ROOT
+def test_a_full_disk_is_one_line_keeps_the_checkpoint_and_resumes_from_a_copy(tmp_path):
+    """A real 200 kB tmpfs fills at the second checkpoint (each is ~140 kB): one line naming the file and the cause,
+    exit 1, no .tmp left, the last checkpoint whole; resumed from a copy on a disk with space, every update once."""
+    import shutil
+
+    disk = tmp_path / "small"
+    disk.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(disk)], check=True)
+    try:
+        argv = ["--env-id", "Reacher-v4", "--lambda-hjb", "1", "--num-steps", "256", "--total-timesteps", "2560",
+                "--checkpoint-every", "1", "--eval-episodes", "1"]
+        proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), *argv, "--run-dir", str(disk),
+                               "--run-name", "r"], capture_output=True, text=True, check=False)
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+        (line,) = proc.stderr.strip().splitlines()
+        assert line.startswith(f"hjbppo.py: error: cannot write {disk}/r/") and "No space left on device" in line
+        assert f"--resume {disk}/r" in line
+        assert not [f for f in os.listdir(disk / "r") if f.endswith(".tmp")]
+        saved = torch.load(disk / "r" / "checkpoint.pt", weights_only=True)  # whole, and a real update boundary
+        assert saved["update"] >= 1 and saved["global_step"] == 256 * saved["update"]
+        shutil.copytree(disk / "r", tmp_path / "copy")
+    finally:
+        subprocess.run(["umount", str(disk)], check=True)
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), "--resume", str(tmp_path / "copy")],
+                          capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert [int(r["update"]) for r in read_csv(tmp_path / "copy" / "progress.csv")] == list(range(1, 11))
+
+
+@AS_ROOT
+def test_a_run_directory_that_cannot_be_created_is_one_line_exit_2(tmp_path):
+    """As root os.access calls /proc writable, but mkdir there fails: the real operation is what is checked."""
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), "--run-dir", "/proc/hjbppo-test",
+                           "--total-timesteps", "2048"], capture_output=True, text=True, check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("hjbppo.py: error: --run-dir /proc/hjbppo-test") and "cannot be created" in line
 
 
 def test_resume_after_a_kill_without_checkpoint_redoes_the_lost_updates_once(tmp_path):
@@ -867,6 +913,17 @@ def test_track_logs_config_and_every_scalar_to_wandb_offline(tmp_path, monkeypat
     episodes = [h["charts/episodic_return"] for h in history if "charts/episodic_return" in h]
     assert episodes == pytest.approx([float(e["episodic_return"]) for e in read_csv(os.path.join(run_dir,
                                                                                                  "episodes.csv"))])
+
+
+def test_track_on_resume_continues_the_same_wandb_run(tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    monkeypatch.chdir(tmp_path)
+    run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "256", "--track"))
+    first = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["wandb_id"]
+    hjbppo.train(hjbppo.parse_args(["--resume", run_dir, "--total-timesteps", "384"]))
+    ids = sorted(p.name.rsplit("-", 1)[-1] for p in Path(tmp_path, "wandb").glob("offline-run-*"))
+    assert first and ids == [first, first]  # two sessions of one W&B run, not two runs
 
 
 def test_v5_ids_take_the_v4_tasks_lambda_and_config_says_which(tmp_path):
