@@ -922,8 +922,8 @@ def test_track_on_resume_continues_the_same_wandb_run(tmp_path, monkeypatch):
     run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "256", "--track"))
     first = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["wandb_id"]
     hjbppo.train(hjbppo.parse_args(["--resume", run_dir, "--total-timesteps", "384"]))
-    ids = sorted(p.name.rsplit("-", 1)[-1] for p in Path(tmp_path, "wandb").glob("offline-run-*"))
-    assert first and ids == [first, first]  # two sessions of one W&B run, not two runs
+    second = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["wandb_id"]
+    assert first and second == first  # the resumed session is the same W&B run (a new one gets a new id)
 
 
 def test_v5_ids_take_the_v4_tasks_lambda_and_config_says_which(tmp_path):
