@@ -1,16 +1,14 @@
 """HJBPPO (Mukherjee & Liu, 2023): PPO-Clipped whose critic is also a physics-informed neural network (PINN).
 The only change to PPO is the critic loss (Algorithm 1, line 8), J(phi) = 0.5 MSE_u + lambda_HJB MSE_f, where MSE_f
-(eq. 6) is the mean squared HJB residual V(x_t) ln(gamma) + R_t + grad_x V(x_t) . (x_{t+1} - x_t) / dt, with grad_x V
-exact by autograd. `--lambda-hjb 0` is plain PPO. Equation numbers are the paper's. Every line that PPO does not have
-carries the HJBPPO tag, and deleting those lines leaves a working PPO (README: "The diff from PPO"). The file reads
-top to bottom: the math, the networks, `train` (Algorithm 1) and its steps; then the plumbing (no math).
-"""
+(eq. 6) is the mean squared HJB residual V(x_t) ln(gamma) + R_t + grad_x V(x_t) . (x_{t+1} - x_t) / dt, grad_x V by
+autograd. `--lambda-hjb 0` is plain PPO. Equation numbers are the paper's. Deleting the lines tagged HJBPPO leaves a
+working PPO. Top to bottom: the math, the networks, `train` (Algorithm 1) and its steps; then plumbing (no math)."""
 import argparse
 import contextlib
 import csv
 import importlib.metadata
+import importlib.util
 import io
-import itertools
 import json
 import math
 import os
@@ -64,8 +62,7 @@ def compute_gae(rewards, values, next_values, terminations, truncations, gamma, 
     not_done = 1.0 - torch.maximum(term, truncations.to(values.dtype))
     delta = (rewards + gamma * (1.0 - term) * next_values - values).numpy()
     decay = (gamma * gae_lambda * not_done).numpy()
-    adv = np.zeros_like(delta)
-    last = np.zeros_like(delta[0])
+    adv, last = np.zeros_like(delta), np.zeros_like(delta[0])
     for t in reversed(range(len(delta))):  # numpy: a per-step loop of tiny torch ops costs ~10x more
         last = adv[t] = delta[t] + decay[t] * last
     advantages = torch.from_numpy(adv)
@@ -93,8 +90,7 @@ def clipped_surrogate_loss(new_logprob, old_logprob, advantages, clip_coef):
 
 
 def ppo_hjb_loss(agent, mb, args):
-    """Algorithm 1, lines 5-9 on one minibatch: L_clip + vf_coef * MSE_u + lambda_HJB * MSE_f - ent_coef * H.
-    Returns the loss, its parts (detached, the loss columns of progress.csv) and the new log-probabilities."""
+    """Algorithm 1, lines 5-9 on a minibatch: L_clip + vf_coef MSE_u + lambda_HJB MSE_f - ent_coef H; its parts too."""
     adv = mb["advantages"]
     if args.norm_adv:
         adv = (adv - adv.mean(-1, keepdim=True)) / (adv.std(-1, keepdim=True) + 1e-8)
@@ -135,8 +131,8 @@ def mlp(n_in, n_out, head_gain):
 
 
 class Agent(nn.Module):
-    """Gaussian actor and tanh critic (C-infinity, Theorem 1), both fed the raw x: --norm-obs is their first
-    (frozen-per-update) layer, so grad_x V in the HJB residual is the gradient with respect to x itself."""
+    """Gaussian actor, tanh critic (C-infinity, Theorem 1), both fed the raw x: --norm-obs is their first (frozen per
+    update) layer, so grad_x V in the HJB residual is the gradient with respect to x itself."""
 
     def __init__(self, obs_dim, act_dim, norm_obs=False):
         super().__init__()
@@ -193,8 +189,7 @@ def train(args):
                        optimizer.param_groups[0]["lr"], rollout_s, time.time() - t0)
             if not all(math.isfinite(v) for v in losses.values()):
                 close_files(run)
-                fail(f"a loss became non-finite at update {run['update']} ("
-                     + ", ".join(f"{k} {v:.4g}" for k, v in losses.items()) + "); lower --learning-rate"
+                fail(f"a loss became non-finite at update {run['update']} ({losses}); lower --learning-rate"
                      + " or --lambda-hjb"  # HJBPPO
                      + f". Logs so far are in {run['dir']}", code=1)
             run["boundary"] = boundary_state(run)  # what a checkpoint holds besides the networks and optimizer
@@ -204,9 +199,8 @@ def train(args):
 
 
 def collect_rollout(envs, agent, obs, eps, stop=None):
-    """Algorithm 1, line 3: T steps of a_t = mu(x_t) + sigma * eps_t ~ N(mu(x_t), sigma^2), eps: [T, N, A]. Returns the
-    rollout (numpy [T, N, ...]; next_obs is the real x_{t+1}), the obs to act on next, and (steps into the rollout,
-    return, length) of each finished episode; the rollout is None if the `stop` event was set (by a signal)."""
+    """Algorithm 1, line 3: T steps of a_t = mu(x_t) + sigma eps_t, eps [T, N, A]. Returns the rollout (numpy [T, N, ...],
+    next_obs the real x_{t+1}; None if `stop` got set), the next obs, and each ended episode's (step, return, length)."""
     T, N, act_dim = eps.shape
     noise = (agent.actor_logstd.exp() * eps).detach().cpu().numpy()
     policy_mean, low, high = numpy_policy_mean(agent), envs.single_action_space.low, envs.single_action_space.high
@@ -227,8 +221,7 @@ def collect_rollout(envs, agent, obs, eps, stop=None):
 
 
 def compute_advantages(agent, ro, args, rewards=None):
-    """Algorithm 1, line 4: V(x_t), V(x_{t+1}) and the old log-probabilities in one batched pass, then GAE.
-    Returns the flat batch [T * N, ...] that the update samples minibatches from. rewards: scaled ones, if any."""
+    """Algorithm 1, line 4: V(x_t), V(x_{t+1}), old log-probabilities and GAE; the flat batch [T * N, ...] to sample."""
     T, N = ro["rewards"].shape
     flat = {k: torch.from_numpy(ro[k]).to(args.device).reshape(T * N, -1) for k in ("obs", "next_obs", "actions")}
     rewards = torch.from_numpy(ro["rewards"]) if rewards is None else rewards
@@ -245,17 +238,15 @@ def compute_advantages(agent, ro, args, rewards=None):
 
 
 def update_networks(agent, optimizer, batch, perms, args):
-    """Algorithm 1, lines 5-9: for each epoch's permutation, minibatch steps of one Adam on ppo_hjb_loss, as in SB3.
-    Returns the mean of each loss part over all minibatches and each sample's log-probability at its step."""
+    """Algorithm 1, lines 5-9: minibatch Adam steps on ppo_hjb_loss per epoch's permutation, as SB3; mean losses."""
     batch_size, mbs = len(batch["obs"]), args.minibatch_size
     flat_params = [p for group in optimizer.param_groups for p in group["params"]]
     losses, new_logprobs = [], torch.zeros((len(perms), batch_size), device=args.device)
     for epoch, perm in enumerate(perms):
         shuffled = {k: v[perm] for k, v in batch.items()}  # one gather per epoch; minibatches are views
         for start in range(0, batch_size, mbs):
-            loss, parts, new_logprob = ppo_hjb_loss(agent, {k: v[start:start + mbs] for k, v in shuffled.items()},
-                                                    args)
-            optimizer.zero_grad(set_to_none=False)
+            loss, parts, new_logprob = ppo_hjb_loss(agent, {k: v[start:start + mbs] for k, v in shuffled.items()}, args)
+            optimizer.zero_grad(set_to_none=False)  # the grads stay views into make_optimizer's buffers
             loss.backward()
             nn.utils.clip_grad_norm_(flat_params, args.max_grad_norm, foreach=True)
             optimizer.step()
@@ -268,19 +259,17 @@ def update_networks(agent, optimizer, batch, perms, args):
 
 
 def mean_losses(losses):
-    """{name: mean over the minibatches} of the loss parts, as 0-d (or [K]) tensors. A float32 column mean depends on
-    how many columns are stacked with it; stacks of 2 or 3, as here, give the logs of earlier versions bit for bit."""
-    groups = [("mse_u", "policy_loss")]
+    """{name: mean over the minibatches} of the loss parts. A float32 column mean depends on how many columns are
+    stacked with it; stacks of 2 or 3, as here, give the logs of earlier versions bit for bit."""
+    means, groups = {}, [("mse_u", "policy_loss")]
     groups.append(("mse_f", "mse_f_paper", "mse_f_consistent"))  # HJBPPO
-    means = {}
     for keys in groups:
         stacked = torch.stack([torch.stack([m[k] for k in keys], -1) for m in losses])  # [minibatches, ..., keys]
         means.update(zip(keys, stacked.mean(0).unbind(-1)))
     return means
 
 
-def normalize_rewards(ro, run, gamma):
-    """--norm-reward, as SB3's VecNormalize: divide by the std of the running discounted return."""
+def normalize_rewards(ro, run, gamma):  # --norm-reward, as SB3's VecNormalize: R / std of the discounted return
     returns = np.zeros_like(ro["rewards"])
     for t in range(len(returns)):
         run["discounted"] = run["discounted"] * gamma + ro["rewards"][t]
@@ -290,7 +279,7 @@ def normalize_rewards(ro, run, gamma):
     return torch.from_numpy(ro["rewards"]) * torch.rsqrt(run["ret_moments"][1] + 1e-8)
 
 
-# ----------------------------------------------------------------------------- plumbing: arguments (no math below)
+# ----------------------------------------------------------------------------- plumbing (no math below)
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description="HJBPPO (lambda-hjb > 0) or PPO (lambda-hjb 0) on a Gymnasium Box env.",
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -299,7 +288,6 @@ def parse_args(argv=None):
     a("--total-timesteps", type=int, default=1_000_000, help="paper: 1M (10M on some tasks)")
     a("--num-envs", type=int, default=1, help="parallel envs (SB3 default)")
     a("--seed", type=int, default=1, help="seeds python, numpy, torch and the envs; also the eval episodes")
-    # Paper, Table 1
     a("--num-steps", type=int, default=2048, help="Table 1: horizon T per env per update")
     a("--learning-rate", type=float, default=3e-4, help="Table 1: Adam stepsize (alpha_1, actor)")
     a("--critic-learning-rate", type=float, default=None, help="Algorithm 1: alpha_2; None: --learning-rate")
@@ -310,7 +298,6 @@ def parse_args(argv=None):
     a("--lambda-hjb", type=float, default=None, help="Table 2 weight of MSE_f; None: the paper's")  # HJBPPO
     a("--hjb-form", choices=("paper", "consistent"), default="paper", help="paper: eq. (6) as printed")  # HJBPPO
     a("--dt", type=float, default=None, help="env time step of eq. (6); None: env.unwrapped.dt")  # HJBPPO
-    # PPO-Clipped as in Stable-Baselines3, which the paper modified
     a("--clip-coef", type=float, default=0.2, help="SB3 default: clip range epsilon")
     a("--clip-vloss", action="store_true", help="clip the value loss as CleanRL does (SB3 default: off)")
     a("--ent-coef", type=float, default=0.0, help="SB3 default")
@@ -354,10 +341,9 @@ def parse_args(argv=None):
 
 def check_args(args):
     task = args.env_id[:-1] + "4" if args.env_id.endswith("-v5") else args.env_id  # HJBPPO: v5 is the same robot
-    if args.lambda_hjb is None:  # HJBPPO
-        if task not in PAPER_LAMBDA_HJB:  # HJBPPO
-            fail(f"the paper has no lambda_HJB for {args.env_id}; pass --lambda-hjb (0 for plain PPO)")  # HJBPPO
-        args.lambda_hjb = PAPER_LAMBDA_HJB[task]  # HJBPPO
+    if args.lambda_hjb is None and task not in PAPER_LAMBDA_HJB:  # HJBPPO
+        fail(f"the paper has no lambda_HJB for {args.env_id}; pass --lambda-hjb (0 for plain PPO)")  # HJBPPO
+    args.lambda_hjb = PAPER_LAMBDA_HJB[task] if args.lambda_hjb is None else args.lambda_hjb  # HJBPPO
     args.critic_learning_rate = args.learning_rate if args.critic_learning_rate is None else args.critic_learning_rate
     rules = [(n, getattr(args, n) > 0, "be positive") for n in (
         "num_envs", "num_steps", "update_epochs", "minibatch_size", "total_timesteps", "torch_threads", "learning_rate",
@@ -381,17 +367,13 @@ def check_args(args):
     return args
 
 
-def check_machine(args):
-    """What the machine must offer (device, renderer, wandb), checked before anything is written."""
+def check_machine(args):  # what the machine must offer (device, renderer, wandb), checked before anything is written
     try:
         torch.zeros(1, device=args.device)
     except Exception as e:  # an unknown device string, or a torch built without that backend
         fail(f"--device {args.device} is not usable here ({str(e).splitlines()[0]}); use --device cpu")
-    if args.track:
-        try:
-            import wandb  # noqa: F401
-        except ImportError:
-            fail("--track logs to Weights & Biases, which is not installed: pip install wandb")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        fail("--track logs to Weights & Biases, which is not installed: pip install wandb")
     if args.capture_video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless MuJoCo; read when mujoco is first imported
         try:
@@ -401,39 +383,33 @@ def check_machine(args):
         except Exception as e:
             fail(f"--capture-video cannot render {args.env_id} ({type(e).__name__}: {str(e).splitlines()[0][:80]}); "
                  "install moviepy and libegl1 (MUJOCO_GL=egl) or libosmesa6 (MUJOCO_GL=osmesa), see README")
-    if args.env_id.endswith("-v4") and args.env_id[:-1] + "5" in gym.envs.registry and not args.resume:
+    if args.env_id.endswith("-v4") and args.env_id[:-1] + "5" in gym.envs.registry and not (args.resume or args.eval):
         print(f"note: {args.env_id} is the paper's version; Gymnasium also has {args.env_id[:-1]}5 (README)")
     return args
 
 
-# ----------------------------------------------------------------------------- environment
 def make_env(env_id, **kwargs):
-    try:  # MuJoCo's notes on deprecated attributes of the v4 models are not the user's to act on
+    if importlib.util.find_spec("mujoco"):  # its notes on the v4 models' deprecated attributes are not the user's
         __import__("mujoco").set_mju_user_warning(lambda m: "deprecated" in m or print(m, file=sys.stderr))
-    except ImportError:
-        pass
     try:
         env = gym.make(env_id, **kwargs)
     except gym.error.Error as e:
         fail(f"unknown environment {env_id!r} ({e}); pass a registered Gymnasium id, e.g. Reacher-v4")
-    if not isinstance(env.action_space, gym.spaces.Box):
-        fail(f"{env_id} has a {type(env.action_space).__name__} action space; HJBPPO needs a continuous (Box) one")
-    if not isinstance(env.observation_space, gym.spaces.Box):
-        fail(f"{env_id} has a {type(env.observation_space).__name__} observation space; HJBPPO needs a Box one")
+    for name, space in (("action", env.action_space), ("observation", env.observation_space)):
+        if not isinstance(space, gym.spaces.Box):
+            fail(f"{env_id} has a {type(space).__name__} {name} space; HJBPPO needs a continuous (Box) one")
     return gym.wrappers.FlattenObservation(env) if len(env.observation_space.shape) != 1 else env
 
 
-def make_envs(args):
-    """SAME_STEP autoreset: step() returns the reset obs, and the true final obs x_{t+1} is in info."""
+def make_envs(args):  # SAME_STEP autoreset: step() returns the reset obs, and the true final obs x_{t+1} is in info
     envs = gym.vector.SyncVectorEnv([lambda: make_env(args.env_id)] * args.num_envs,
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     return gym.wrappers.vector.RecordEpisodeStatistics(envs)
 
 
 def step_envs(envs, actions):
-    """Step; return (obs to act on next, the real x_{t+1}, rewards, terminated, truncated, info). Where an episode
-    ended, obs is the next episode's reset obs and x_{t+1} the final obs in info["final_obs"]: the reset obs in GAE
-    or eq. (6) would invent a jump (x_{t+1} - x_t) / dt that the dynamics never made."""
+    """Returns (obs to act on next, the real x_{t+1}, rewards, terminated, truncated, info). At an episode's end x_{t+1}
+    is info["final_obs"], not the reset obs, which in GAE or eq. (6) would be a jump the dynamics never made."""
     obs, rewards, terminated, truncated, info = envs.step(actions)
     ended = terminated | truncated
     next_obs = obs.copy() if ended.any() else obs
@@ -442,15 +418,11 @@ def step_envs(envs, actions):
     return obs, next_obs, rewards, terminated, truncated, info
 
 
-# ----------------------------------------------------------------------------- plumbing: the optimizer and the rollout actor, fast
-def make_optimizer(agent, args):
-    """Speed trick for `torch.optim.Adam([{actor params, lr: alpha_1}, {critic params, lr: alpha_2}], eps=1e-5)`
-    (Algorithm 1, lines 7, 9): each group's parameters and gradients become views into one flat buffer, so the fused
-    step and the clipping handle 2 tensors, not 13 (~10% of an update). Zero gradients with set_to_none=False."""
+def make_optimizer(agent, args):  # speed trick for Adam([actor at alpha_1, critic at alpha_2], eps=1e-5)
     groups = []
     for params, lr in (([*agent.actor_mean.parameters(), agent.actor_logstd], args.learning_rate),
                        (list(agent.critic.parameters()), args.critic_learning_rate)):
-        flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in params]))
+        flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in params]))  # Adam and clipping: 2 tensors, not 13
         flat.grad = torch.zeros_like(flat)
         offset = 0
         for p in params:
@@ -461,9 +433,7 @@ def make_optimizer(agent, args):
     return torch.optim.Adam(groups, eps=1e-5, fused=agent.obs_mean.device.type in ("cpu", "cuda"))
 
 
-def numpy_policy_mean(agent):
-    """Speed trick; the plain equivalent is `agent.mean(torch.as_tensor(x)).numpy()`, mu(x) of the actor.
-    A 1-row torch forward costs ~35 us of dispatch and this numpy copy ~6 us: it halves the per-step overhead."""
+def numpy_policy_mean(agent):  # speed trick for agent.mean(x).numpy(): ~6 us a step, not torch's ~35
     layers = [(m.weight.detach().cpu().numpy().T.copy(), m.bias.detach().cpu().numpy().copy())
               for m in agent.actor_mean if isinstance(m, nn.Linear)]
     shift = agent.obs_mean.cpu().numpy().copy() if agent.norm_obs else 0.0
@@ -478,25 +448,21 @@ def numpy_policy_mean(agent):
     return mean
 
 
-def update_running_moments(mean, var, count, batch):
-    """Merge a batch [B, ...] into running (mean, var, count) (Chan et al.'s parallel formula)."""
+def update_running_moments(mean, var, count, batch):  # merge a batch in (Chan et al.'s parallel formula)
     b, n = batch.double(), batch.shape[0]
     total, delta = count + n, b.mean(0) - mean.double()
     new_var = (var.double() * count + b.var(0, unbiased=False) * n + delta**2 * count * n / total) / total
     return (mean.double() + delta * n / total).to(mean.dtype), new_var.to(var.dtype), total
 
 
-# ----------------------------------------------------------------------------- plumbing: the run
-def open_run(args, envs, agent, optimizer):
-    """The run's directory, logs, counters and signal handler; a resume restores them from its checkpoint."""
+def open_run(args, envs, agent, optimizer):  # directory, logs, counters, signals; on --resume, the checkpoint's
     run = {"update": 0, "global_step": 0, "num_updates": args.total_timesteps // (args.num_steps * args.num_envs),
            "recent_returns": deque(maxlen=50), "discounted": np.zeros(args.num_envs),  # --norm-reward's state
            "ret_moments": (torch.zeros(()), torch.ones(()), torch.zeros((), dtype=torch.float64)),
            "envs": envs, "agent": agent, "optimizer": optimizer, "wandb": None, "stop": threading.Event()}
     ckpt = load_file(args.resume, need="checkpoint") if args.resume else {}
     if args.resume:
-        agent.load_state_dict(ckpt["agent"])
-        optimizer.load_state_dict(ckpt["optimizer"])
+        agent.load_state_dict(ckpt["agent"]), optimizer.load_state_dict(ckpt["optimizer"])
         run.update({k: ckpt[k] for k in ("ret_moments", "update", "global_step")}, dir=os.path.dirname(args.resume))
         run["recent_returns"].extend(ckpt["recent_returns"])
         rng = ckpt["rng"]
@@ -506,9 +472,10 @@ def open_run(args, envs, agent, optimizer):
     else:  # a new directory, never an existing run's (a --run-name was checked free)
         base = os.path.join(args.run_dir, args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__"
                                                            f"{int(time.time())}")
-        candidates = itertools.chain([base], (f"{base}_{i}" for i in itertools.count(1)))
+        candidates = [base] + [f"{base}_{i}" for i in range(1, 100)]  # a run of the same name and second: a suffix
         run["dir"] = make_run_dir(next(d for d in candidates if not os.path.exists(d)), "--run-dir")
-    open_logs(run, args, "hjbppo.py", resumed=bool(args.resume), wandb_id=ckpt.get("wandb_id"))
+    with write_errors_in_one_line(run):  # config.json and the logs' first writes
+        open_logs(run, args, "hjbppo.py", resumed=bool(args.resume), wandb_id=ckpt.get("wandb_id"))
 
     def handler(signum, frame):  # a first SIGINT/SIGTERM: finish this step, checkpoint, exit; a second: exit now
         if run["stop"].is_set():
@@ -529,20 +496,18 @@ def make_run_dir(path, flag):
     return path
 
 
-def open_logs(run, args, engine, resumed, wandb_id=None):
-    """config.json, TensorBoard (and W&B) and the CSVs of run["dir"]. A resumed run drops the rows past its checkpoint
-    (they are redone) and appends."""
-    for name, column in (("progress", "update"), ("episodes", "global_step")) if resumed else ():
+def open_logs(run, args, engine, resumed, wandb_id=None):  # config.json, TensorBoard and the CSVs
+    for name, column in (("progress", "update"), ("episodes", "global_step")) if resumed else ():  # rows past it go
         with open(path := os.path.join(run["dir"], name + ".csv"), newline="") as f:
             rows = list(csv.reader(f))
         keep = [rows[0]] + [r for r in rows[1:] if len(r) == len(rows[0])  # a row cut short by a full disk: gone
                             and int(r[rows[0].index(column)]) <= run[column]]
         csv.writer(text := io.StringIO()).writerows(keep)
         save_file(path, text.getvalue().encode())
-    versions = {n: importlib.metadata.version(n) for n in ("torch", "gymnasium", "mujoco", "numpy")}
     config = {"args": vars(args), "engine": engine, "env_version": args.env_id[-2:]}  # a resume may extend the run
     config.update(dt=args.dt, lambda_hjb=args.lambda_hjb)  # HJBPPO
-    config["versions"] = {"python": sys.version.split()[0], **versions}
+    config["versions"] = {"python": sys.version.split()[0], **{n: importlib.metadata.version(n) for n in (
+        "torch", "gymnasium", "mujoco", "numpy")}}
     save_file(os.path.join(run["dir"], "config.json"), json.dumps(config, indent=2).encode())
     if args.track:  # as CleanRL: W&B mirrors the TensorBoard scalars (its files go to ./wandb)
         import wandb
@@ -560,25 +525,21 @@ def open_logs(run, args, engine, resumed, wandb_id=None):
     run["start_time"], run["start_step"] = time.time(), run["global_step"]
 
 
-def boundary_state(run):
-    """All a checkpoint holds besides networks and optimizer (which change only in updates)."""
+def boundary_state(run):  # all a checkpoint holds besides networks and optimizer (which change only in updates)
     name, keys, pos, has_gauss, gauss = np.random.get_state()  # as plain lists: torch.load(weights_only=True)
     return {"update": run["update"], "global_step": run["global_step"], "ret_moments": run["ret_moments"],
             "recent_returns": list(run["recent_returns"]), "rng": {"python": random.getstate(), "numpy": [
                 name, keys.tolist(), pos, has_gauss, gauss], "torch": torch.get_rng_state()}}
 
 
-def checkpoint(run, args):
-    """The networks, the optimizer and the state at the last update's end (run["boundary"])."""
-    path = os.path.join(run["dir"], "checkpoint.pt")
-    save_file(path, {"format": FORMAT, "args": vars(args), "agent": run["agent"].state_dict(), "optimizer": run[
-        "optimizer"].state_dict(), "wandb_id": run["wandb"] and run["wandb"].id, **run["boundary"]})
+def checkpoint(run, args):  # the networks, the optimizer and the state at the last update's end (run["boundary"])
+    save_file(os.path.join(run["dir"], "checkpoint.pt"), {"format": FORMAT, "args": vars(args), "agent": run[
+        "agent"].state_dict(), "optimizer": run["optimizer"].state_dict(), "wandb_id": run["wandb"] and run[
+        "wandb"].id, **run["boundary"]})
 
 
-def save_file(path, data):
-    """Write bytes (or a torch object, serialised in memory so that a short write is an OSError naming its cause) to a
-    temporary file, then rename it: a failed write (a full disk) leaves the previous file intact and no .tmp behind."""
-    if not isinstance(data, bytes):
+def save_file(path, data):  # via a .tmp and a rename: a failed write leaves the old file, no .tmp
+    if not isinstance(data, bytes):  # serialised in memory: torch's own short write is no OSError
         torch.save(data, buffer := io.BytesIO())
         data = buffer.getvalue()
     try:
@@ -592,8 +553,7 @@ def save_file(path, data):
 
 
 def log_update(run, args, batch, episodes, losses, new_logprobs, entropy, learning_rate, rollout_s, update_s):
-    """One progress row, TensorBoard (and W&B) scalars and a console line for the update just counted, whatever
-    lambda_hjb is (the paper plots the HJB loss of PPO too)."""
+    """A progress row, TensorBoard (and W&B) scalars and a console line; the HJB loss at any lambda, as the paper."""
     start_step = run["global_step"] - len(batch["obs"])
     logratio = new_logprobs - batch["logprobs"]  # at each minibatch's step, as CleanRL and SB3 report them
     ratio, var_y = logratio.exp(), batch["returns"].var().item()
@@ -612,11 +572,9 @@ def log_update(run, args, batch, episodes, losses, new_logprobs, entropy, learni
            1 - (batch["returns"] - batch["values"]).var().item() / var_y, "learning_rate": learning_rate}
     run["progress"].writerow([row[k] for k in PROGRESS_COLUMNS])
     run["progress_file"].flush(), run["episodes_file"].flush()
-    tags = {"learning_rate": "charts/learning_rate", "mse_u": "losses/value_loss", "policy_loss": "losses/policy_loss",
-            "entropy": "losses/entropy", "approx_kl": "losses/approx_kl", "clipfrac": "losses/clipfrac",
-            "explained_variance": "losses/explained_variance"}
-    tags.update(mse_f="losses/hjb_loss", mse_f_paper="losses/hjb_loss_paper",  # HJBPPO
-                mse_f_consistent="losses/hjb_loss_consistent")  # HJBPPO
+    tags = {k: "losses/" + k for k in ("policy_loss", "entropy", "approx_kl", "clipfrac", "explained_variance")}
+    tags.update(learning_rate="charts/learning_rate", mse_u="losses/value_loss")
+    tags.update({k: "losses/hjb_loss" + k[5:] for k in ("mse_f", "mse_f_paper", "mse_f_consistent")})  # HJBPPO
     for tag, value in {"charts/SPS": sps, **{tag: row[key] for key, tag in tags.items()}}.items():
         run["writer"].add_scalar(tag, value, run["global_step"])
     total = run["num_updates"] * len(batch["obs"])
@@ -627,30 +585,27 @@ def log_update(run, args, batch, episodes, losses, new_logprobs, entropy, learni
 
 
 @contextlib.contextmanager
-def write_errors_in_one_line(run):
-    """A failed write (a full disk, a vanished directory) ends the run with one line naming the file and the cause;
-    the last checkpoint is intact, so the printed resume command works once the cause is gone."""
+def write_errors_in_one_line(run):  # a failed write: one line naming file and cause
     try:
         yield
     except OSError as e:
-        for f in (run["writer"], run["progress_file"], run["episodes_file"]):
-            with contextlib.suppress(OSError):  # their unwritten buffers fail again; closed, they stay quiet
-                f.close()
-        resume = shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run["dir"]])
-        fail(f"cannot write {e.filename or 'the logs in ' + run['dir']} ({e.strerror or e}); resume with: {resume}", 1)
+        close_files(run, after_error=True)
+        again = "resume with: " + shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run["dir"]])
+        again = again if os.path.exists(run["dir"] + "/checkpoint.pt") else "no checkpoint yet: start the run again"
+        fail(f"cannot write {e.filename or 'the logs in ' + run['dir']} ({e.strerror or e}); {again}", 1)
 
 
-def close_files(run):
-    for f in (run["envs"], run["writer"], run["progress_file"], run["episodes_file"]):
-        f.close()
-    if run["wandb"]:  # uploads (or, offline, closes) the mirrored scalars
+def close_files(run, after_error=False):
+    for f in filter(None, map(run.get, ("envs", "writer", "progress_file", "episodes_file"))):  # those opened yet
+        with contextlib.suppress(*[OSError] * after_error):  # after a failed write, their buffers fail again
+            f.close()
+    if run.get("wandb"):  # uploads (or, offline, closes) the mirrored scalars
         run["wandb"].finish()
     for signum, previous in zip((signal.SIGINT, signal.SIGTERM), run.get("previous_handlers", ())):
         signal.signal(signum, previous)
 
 
-def close_run(run, args, agent):
-    """After the last update: model.pt and the deterministic evaluation. After a signal: checkpoint and exit."""
+def close_run(run, args, agent):  # model.pt and the evaluation; after a signal, a checkpoint and exit
     if run["stop"].is_set():
         checkpoint(run, args)  # still under our handler: a second signal now exits, the old checkpoint intact
         close_files(run)
@@ -667,17 +622,13 @@ def close_run(run, args, agent):
         import wandb
         run["wandb"].log({"videos/eval": [wandb.Video(os.path.join(videos, f)) for f in sorted(os.listdir(videos))]})
     close_files(run)
-    print(f"deterministic eval over {result['episodes']} episodes: {result['mean']:.2f} +- {result['std']:.2f}; "
-          f"results in {run['dir']}")
     return run["dir"]
 
 
-def load_file(path, need):
-    """Load a checkpoint (need="checkpoint") or a model or checkpoint (need="model"); one-line error if not."""
-    file = path
-    if os.path.isdir(path):  # a run directory: its final model if there is one, else its checkpoint
-        file = os.path.join(path, "model.pt" if need == "model" and os.path.exists(os.path.join(
-            path, "model.pt")) else "checkpoint.pt")
+def load_file(path, need):  # a checkpoint (need="checkpoint"), or a model or checkpoint (need="model")
+    model, file = os.path.join(path, "model.pt"), path  # a run directory: its model if it has one, else its checkpoint
+    if os.path.isdir(path):
+        file = model if need == "model" and os.path.exists(model) else os.path.join(path, "checkpoint.pt")
     try:
         data = torch.load(file, map_location="cpu", weights_only=True)
     except Exception as e:  # any way a file can fail to load (missing, truncated, not a torch file) is one error
@@ -688,10 +639,7 @@ def load_file(path, need):
     return {**data, "file": file}
 
 
-# ----------------------------------------------------------------------------- evaluation
-def evaluate(agent, env_id, episodes, seed, video_dir=None):
-    """Per-episode returns of the deterministic controller u(x) = argmax_a pi(a|x) = mu(x); with video_dir, every
-    episode is recorded there (Gymnasium's RecordVideo, MuJoCo's offscreen renderer)."""
+def evaluate(agent, env_id, episodes, seed, video_dir=None):  # returns of u(x) = mu(x), videos to video_dir
     env = make_env(env_id, **({"render_mode": "rgb_array"} if video_dir else {}))
     if video_dir:
         env = gym.wrappers.RecordVideo(env, video_dir, lambda _: True, name_prefix="eval", disable_logger=True)
@@ -711,24 +659,21 @@ def evaluate(agent, env_id, episodes, seed, video_dir=None):
 
 def evaluate_saved(args):
     data = load_file(args.eval, need="model")
-    saved = argparse.Namespace(**data["args"])
+    saved, path = argparse.Namespace(**data["args"]), os.path.dirname(data["file"])
+    check_machine(argparse.Namespace(**{**vars(args), "env_id": saved.env_id}))  # the renderer, for --capture-video
     space = make_env(saved.env_id)
     agent = Agent(space.observation_space.shape[0], space.action_space.shape[0], saved.norm_obs)
     agent.load_state_dict(data["agent"])
-    path, videos = os.path.dirname(data["file"]), None
-    if args.capture_video:
-        check_machine(argparse.Namespace(**{**vars(args), "env_id": saved.env_id}))
-        videos = os.path.join(path, "videos")
-    result = write_eval(path, evaluate(agent, saved.env_id, args.eval_episodes, args.seed, videos), args.seed)
-    print(f"eval {saved.env_id}: mean {result['mean']:.2f} std {result['std']:.2f} min {result['min']:.2f} "
-          f"max {result['max']:.2f} over {result['episodes']} episodes (written to {path}/eval.json)")
-    return result
+    videos = os.path.join(path, "videos") if args.capture_video else None
+    return write_eval(path, evaluate(agent, saved.env_id, args.eval_episodes, args.seed, videos), args.seed)
 
 
 def write_eval(run_dir, returns, seed):
-    result = {"episodes": len(returns), "seed": seed, "mean": float(np.mean(returns)), "std": float(np.std(returns)),
-              "min": float(np.min(returns)), "max": float(np.max(returns)), "returns": returns}
+    result = {"episodes": len(returns), "seed": seed, **{k: float(getattr(np, k)(returns)) for k in (
+        "mean", "std", "min", "max")}, "returns": returns}
     save_file(os.path.join(run_dir, "eval.json"), json.dumps(result, indent=2).encode())
+    print(f"deterministic eval over {len(returns)} episodes: {result['mean']:.2f} +- {result['std']:.2f} (min "
+          f"{result['min']:.2f}, max {result['max']:.2f}); written to {run_dir}/eval.json")
     return result
 
 

@@ -1,5 +1,6 @@
 """Tests for hjbppo.py. Every assertion compares against an independent computation: a hand derivation,
 finite differences, a slow reference loop, a closed-form solution, or a plain torch.distributions version."""
+import contextlib
 import copy
 import csv
 import itertools
@@ -408,7 +409,7 @@ def test_deleting_the_hjbppo_lines_leaves_the_ppo_that_lambda_zero_runs(tmp_path
 
     lines = open_text(HERE, "hjbppo.py").splitlines(keepends=True)
     ppo = "".join(line for line in lines if "# HJBPPO" not in line)
-    assert len(lines) - len(ppo.splitlines()) > 40
+    assert len(lines) - len(ppo.splitlines()) > 30  # the residual, the loss term, dt, the logs, the flags
     names = {n.id for n in ast.walk(ast.parse(ppo)) if isinstance(n, ast.Name)} | {
         n.attr for n in ast.walk(ast.parse(ppo)) if isinstance(n, ast.Attribute)}
     assert not names & {"dt", "lambda_hjb", "hjb_form", "hjb_residual", "PAPER_LAMBDA_HJB"}, names
@@ -606,6 +607,18 @@ def test_a_full_disk_is_one_line_keeps_the_checkpoint_and_resumes_from_a_copy(tm
         saved = torch.load(disk / "r" / "checkpoint.pt", weights_only=True)  # whole, and a real update boundary
         assert saved["update"] >= 1 and saved["global_step"] == 256 * saved["update"]
         shutil.copytree(disk / "r", tmp_path / "copy")
+        (disk / "fill").write_bytes(b"")
+        with contextlib.suppress(OSError), open(disk / "fill", "wb") as f:  # the rest of the disk, to the last byte
+            while True:
+                f.write(b"x" * 4096)
+        for script, out in (("hjbppo.py", "fresh"), ("benchmarks/batched.py", "batch")):  # config.json cannot be written
+            seeds = ["--seeds", "1", "2"] if "batched" in script else ["--run-name", "r"]
+            proc = subprocess.run([sys.executable, os.path.join(HERE, script), *argv, *seeds, "--run-dir",
+                                   str(disk / out)], capture_output=True, text=True, check=False)
+            assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+            (line,) = proc.stderr.strip().splitlines()
+            assert f"cannot write {disk}/{out}/" in line and "config.json (No space left on device)" in line
+            assert "no checkpoint yet" in line and not list((disk / out).rglob("*.tmp"))
     finally:
         subprocess.run(["umount", str(disk)], check=True)
     proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), "--resume", str(tmp_path / "copy")],

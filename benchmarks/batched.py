@@ -260,7 +260,7 @@ def train(ours, seed_args):
     runs = batch_run["runs"]
     obs = np.stack([e.reset(seed=a.seed + batch_run["global_step"])[0] for e, a in zip(envs, seed_args)])
     failed = batch_run["failed"]
-    with write_errors_in_one_line(batch_run):
+    with write_errors_in_one_line(batch_run, ours):
         while batch_run["update"] < batch_run["num_updates"] and not batch_run["stop"].is_set():
             for group, lr in zip(optimizer.param_groups, (args.learning_rate, args.critic_learning_rate)):
                 group["lr"] = (1.0 - batch_run["update"] / batch_run["num_updates"] if args.anneal_lr else 1.0) * lr
@@ -330,8 +330,9 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
             fail(f"{run['dir']} exists but {path} does not; pick another --run-dir or remove it")
         else:
             hjbppo.make_run_dir(run["dir"], "--run-dir")
-        hjbppo.open_logs(run, a, {"name": "benchmarks/batched.py", "seeds": ours.seeds}, resumed=ckpt is not None)
         batch_run["runs"].append(run)
+        with write_errors_in_one_line(batch_run, ours):  # config.json and the logs' first writes
+            hjbppo.open_logs(run, a, {"name": "benchmarks/batched.py", "seeds": ours.seeds}, resumed=ckpt is not None)
 
     def handler(signum, frame):  # as hjbppo.py's: the first signal stops after this step, a second at once
         if batch_run["stop"].is_set():
@@ -345,17 +346,17 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
 
 
 @contextlib.contextmanager
-def write_errors_in_one_line(batch_run):
-    """As hjbppo.write_errors_in_one_line, for the batch: one line, the last checkpoint intact, the resume command."""
+def write_errors_in_one_line(batch_run, ours):
+    """As hjbppo.write_errors_in_one_line, for the batch: one line, the last checkpoint intact, what to run next."""
     try:
         yield
     except OSError as e:
         for run in batch_run["runs"]:
-            for f in (run["writer"], run["progress_file"], run["episodes_file"]):
-                with contextlib.suppress(OSError):
-                    f.close()
-        fail(f"cannot write {e.filename or 'the logs'} ({e.strerror or e}); once that is fixed, the same command "
-             f"resumes: {shlex.join([sys.executable, os.path.relpath(__file__), *sys.argv[1:]])}", code=1)
+            hjbppo.close_files(run, after_error=True)
+        again = shlex.join([sys.executable, os.path.relpath(__file__), *sys.argv[1:]])
+        again = f"once that is fixed, the same command resumes: {again}" if os.path.exists(checkpoint_path(
+            ours.run_dir, ours.seeds)) else f"no checkpoint yet: remove the seed directories in {ours.run_dir}, rerun"
+        fail(f"cannot write {e.filename or 'the logs'} ({e.strerror or e}); {again}", code=1)
 
 
 def checkpoint_path(run_dir, seeds):

@@ -2,15 +2,17 @@
 
     python benchmarks/plot.py [--results results]
 
-Writes results/figures/ (reward curves: a grid and one PNG per task; HJB losses in both forms; the Bellman loss)
-and results/summary.md (the table, the probabilities of improvement, the IQM and the verdicts). Only finished
-runs (eval.json present) count; missing ones are listed. Statistics use rliable's stratified bootstrap
+Writes results/figures/ (reward curves: a grid and one PNG per task; HJB losses in both forms; the Bellman loss;
+final return and area under the curve against lambda, lambda_<task>.png) and results/summary.md (the table, the
+per-task verdicts, stability, the across-task verdict, lambda sensitivity). Only finished runs (eval.json present)
+count; missing ones are listed. Statistics use rliable's stratified bootstrap
 (95% CIs, 2000 replications, a fixed random state, so the same results give the same numbers).
 """
 import argparse
 import csv
 import json
 import os
+import sys
 
 import matplotlib
 
@@ -20,8 +22,11 @@ import numpy as np  # noqa: E402
 from rliable import library as rly  # noqa: E402
 from rliable import metrics  # noqa: E402
 
-from replicate import SB3_TASKS, TASKS, VARIANTS, grid  # noqa: E402
+from replicate import ROOT, SB3_TASKS, TASKS, VARIANTS, grid  # noqa: E402
 from replicate import parse_args as study_args  # noqa: E402
+
+sys.path.insert(0, ROOT)
+from hjbppo import PAPER_LAMBDA_HJB  # noqa: E402
 
 STYLE = {"ppo": dict(color="tab:red", ls="--", label="PPO (lambda 0)"),
          "hjbppo": dict(color="tab:blue", ls="-", label="HJBPPO (eq. 6 as printed)"),
@@ -40,6 +45,8 @@ CLAIMS = {"HalfCheetah-v4": ("significant improvement", "final"), "Ant-v4": ("si
 EQUIVALENCE = (0.25, 0.75)  # "equal performance" is supported where the CI of P(X > PPO) lies inside this band
 REPS, CI = 2000, 0.95
 LAST_STEPS = 100_000  # "final return": the mean episodic return over the last 100k training steps
+WINDOW = 50  # the paper's curves and bands: 50 consecutive episodes
+ZOOM_STEPS = 500_000  # the reward grid's insets: the last 500k steps, where the late differences are
 
 
 def read_csv(path):
@@ -49,24 +56,43 @@ def read_csv(path):
 
 
 def load(results):
-    """{(task, variant): [run, ...]} of finished runs, and the study's runs that have not finished, in its order."""
-    runs, missing = {}, [(task, variant, seed) for task, variant, seeds in grid(study_args(["--results", results]))
-                         for seed in seeds if not os.path.exists(os.path.join(results, task, variant, f"seed{seed}",
-                                                                              "eval.json"))]
-    for task in TASKS:
-        for variant in VARIANTS:
-            base = os.path.join(results, task, variant)
-            seeds = sorted(int(d[4:]) for d in os.listdir(base) if d.startswith("seed")) if os.path.isdir(base) else []
-            for seed in seeds:
-                d = os.path.join(base, f"seed{seed}")
-                if not os.path.exists(os.path.join(d, "eval.json")):
-                    missing += [] if (task, variant, seed) in missing else [(task, variant, seed)]
-                    continue
-                with open(os.path.join(d, "eval.json")) as f:
-                    ev = json.load(f)
-                runs.setdefault((task, variant), []).append(
-                    {"seed": seed, "progress": read_csv(os.path.join(d, "progress.csv")),
-                     "episodes": read_csv(os.path.join(d, "episodes.csv")), "eval": ev["mean"]})
+    """{(task, variant): [run, ...]} of the study's finished runs, and its runs that have not finished, in its order."""
+    study = [(t, v, seeds) for t, v, seeds, lam in grid(study_args(["--results", results])) if lam is None]
+    return load_cells(results, [((t, v), os.path.join(results, t, v)) for t in TASKS for v in VARIANTS], study)
+
+
+def load_lambda(results):
+    """{(task, variant, lambda): [run, ...]} of the finished lambda-sensitivity runs, and the missing ones."""
+    args = study_args(["--results", results, "--tasks", *TASKS])
+    planned = [((t, v, lam), seeds) for t, v, seeds, lam in grid(args) if lam is not None]
+    base = os.path.join(results, "lambda")
+    cells = [((t, v, float(d[6:])), os.path.join(base, t, v, d)) for t in TASKS for v in VARIANTS[1:3]
+             if os.path.isdir(os.path.join(base, t, v)) for d in sorted(os.listdir(os.path.join(base, t, v)))
+             if d.startswith("lambda")]
+    cells += [(key, os.path.join(base, key[0], key[1], f"lambda{key[2]:g}")) for key, _ in planned
+              if key not in dict(cells)]
+    return load_cells(results, cells, [(*key, seeds) for key, seeds in planned])
+
+
+def load_cells(results, cells, planned):
+    """Read the finished runs of each (key, directory) cell; missing: planned seeds without eval.json, and
+    unfinished run directories, as (*key, seed)."""
+    runs, missing = {}, []
+    for key, base in cells:
+        seeds = sorted(int(d[4:]) for d in os.listdir(base) if d.startswith("seed")) if os.path.isdir(base) else []
+        seeds += [s for *k, plan in planned if tuple(k) == key for s in plan if s not in seeds]
+        for seed in sorted(seeds):
+            d = os.path.join(base, f"seed{seed}")
+            if not os.path.exists(os.path.join(d, "eval.json")):
+                missing.append((*key, seed))
+                continue
+            with open(os.path.join(d, "eval.json")) as f:
+                ev = json.load(f)
+            runs.setdefault(key, []).append(
+                {"seed": seed, "progress": read_csv(os.path.join(d, "progress.csv")),
+                 "episodes": read_csv(os.path.join(d, "episodes.csv")), "eval": ev["mean"]})
+    order = {key: i for i, (key, _) in enumerate(cells)}
+    missing.sort(key=lambda m: (order[m[:-1]], m[-1]))
     return runs, missing
 
 
@@ -76,7 +102,24 @@ def scores(run):
     ep, curve = run["episodes"], run["progress"]["episodic_return"]
     last = ep["global_step"] > run["progress"]["global_step"][-1] - LAST_STEPS
     return {"final": float(np.mean(ep["episodic_return"][last])), "auc": float(np.nanmean(curve)),
-            "init": float(curve[0]), "eval": run["eval"]}
+            "init": float(curve[0]), "eval": run["eval"], "seed": run["seed"], **stability(run)}
+
+
+def stability(run):
+    """spread: the mean, over the episodes that end in the second half of training, of the standard deviation
+    (ddof 0) of the last 50 episode returns (the paper's shaded band); drawdown: the largest fall of the 50-episode
+    running mean below its own running maximum, over the whole run."""
+    ret, end = run["episodes"]["episodic_return"], run["episodes"]["global_step"]
+    if len(ret) < WINDOW:  # too short a run to have one window
+        return {"spread": np.nan, "drawdown": np.nan}
+    windows = np.lib.stride_tricks.sliding_window_view(ret, WINDOW)  # row i: episodes i .. i + 49
+    second_half = end[WINDOW - 1:] > run["progress"]["global_step"][-1] / 2
+    return {"spread": float(np.mean(windows.std(axis=1)[second_half])), "drawdown": drawdown(windows.mean(axis=1))}
+
+
+def drawdown(curve):
+    """The largest fall of the curve below its running maximum."""
+    return float(np.max(np.maximum.accumulate(curve) - curve))
 
 
 def bootstrap(scores, func):
@@ -112,13 +155,14 @@ def verdict(lo, hi, n, anchor=False, equivalence=False):
     return word if n >= PLANNED_SEEDS else f"{word} (interim: {n} of {PLANNED_SEEDS} seeds)"
 
 
-def curves(runs, key, tasks, path, ylabel, log=False, variants=VARIANTS):
-    """Per task, the mean over seeds of `key` against env steps, with a 95% bootstrap band over seeds."""
+def curves(runs, key, tasks, ylabel, log=False, variants=VARIANTS, zoom=False):
+    """Per task, the mean over seeds of `key` against env steps, with a 95% bootstrap band over seeds; zoom: an
+    inset with the means over the last 500k steps on their own y-range. Returns the figure."""
     cols = min(3, len(tasks))
-    fig, axes = plt.subplots((len(tasks) + cols - 1) // cols, cols, figsize=(5 * cols, 3.6 * ((len(tasks) + cols - 1)
-                                                                                                // cols)),
-                             squeeze=False)
+    rows = (len(tasks) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.6 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
+        inset = ax.inset_axes([0.5, 0.08, 0.47, 0.42]) if zoom else None
         for variant in variants:
             group = [r for r in runs.get((task, variant), []) if key in r["progress"]]
             if not group:
@@ -129,13 +173,64 @@ def curves(runs, key, tasks, path, ylabel, log=False, variants=VARIANTS):
             mean, ci = bootstrap(y, lambda s: np.nanmean(s, axis=(0, 1)))
             ax.plot(steps, mean, **{**STYLE[variant], "label": f"{STYLE[variant]['label']} (n={len(group)})"})
             ax.fill_between(steps, ci[0], ci[1], color=STYLE[variant]["color"], alpha=0.2, lw=0)
+            if inset is not None:
+                late = steps > steps[-1] - ZOOM_STEPS
+                inset.plot(steps[late], mean[late], color=STYLE[variant]["color"], ls=STYLE[variant]["ls"], lw=1)
         ax.set(title=task, xlabel="environment steps", ylabel=ylabel, yscale="log" if log else "linear")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper left")
+        if inset is not None:
+            inset.tick_params(labelsize=6)
+            inset.set_title("last 500k steps", fontsize=6, pad=2)
+            inset.xaxis.get_offset_text().set_fontsize(6)
     for ax in axes.flat[len(tasks):]:
         ax.axis("off")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig
+
+
+def lambda_figure(task, study, sweep):
+    """Final return and area under the curve against lambda (log axis), per form, mean and 95% CI over the lambda
+    seeds; Table 2's lambda from the study's runs at the same seeds; PPO's mean and CI as a horizontal band."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for ax, metric in zip(axes, ("final", "auc")):
+        for variant, (lam, m, lo, hi) in lambda_points(task, study, sweep, metric).items():
+            ax.errorbar(lam, m, yerr=[m - lo, hi - m], marker="o", capsize=3, color=STYLE[variant]["color"],
+                        ls=STYLE[variant]["ls"], label=STYLE[variant]["label"])
+        ppo = seed_scores(study.get((task, "ppo"), []), metric, LAMBDA_SEEDS)
+        if len(ppo):
+            m, ci = bootstrap(ppo[:, None], lambda x: np.array([np.mean(x)]))
+            ax.axhspan(ci[0][0], ci[1][0], color=STYLE["ppo"]["color"], alpha=0.15, lw=0)
+            ax.axhline(m[0], **{**STYLE["ppo"], "label": f"PPO (n={len(ppo)})"})
+        ax.axvline(PAPER_LAMBDA_HJB[task], color="k", lw=0.5, ls=":")
+        ax.set(xscale="log", xlabel="lambda_HJB (dotted: Table 2)", title=f"{task}: {METRIC_NAMES[metric]}")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+LAMBDA_SEEDS = study_args([]).lambda_seeds
+METRIC_NAMES = {"final": "final return", "auc": "area under curve"}
+
+
+def seed_scores(group, metric, seeds):
+    return np.array([scores(r)[metric] for r in group if r["seed"] in seeds])
+
+
+def lambda_points(task, study, sweep, metric):
+    """{variant: (lambdas, means, CI lows, CI highs)} over the lambdas with finished runs (Table 2's included)."""
+    out = {}
+    for variant in VARIANTS[1:3]:
+        cells = {lam: g for (t, v, lam), g in sweep.items() if (t, v) == (task, variant)}
+        cells[PAPER_LAMBDA_HJB[task]] = study.get((task, variant), [])
+        rows = []
+        for lam in sorted(cells):
+            x = seed_scores(cells[lam], metric, LAMBDA_SEEDS)
+            if len(x):
+                m, ci = bootstrap(x[:, None], lambda z: np.array([np.mean(z)]))
+                rows.append((lam, m[0], ci[0][0], ci[1][0]))
+        if rows:
+            out[variant] = tuple(np.array(c) for c in zip(*rows))
+    return out
 
 
 def table(runs, missing):
@@ -170,30 +265,113 @@ def table(runs, missing):
             n = min(len(s[task, x]), len(s[task, y]))
             out.append(f"| {task} | {claim} | {metric} | {x} > {y} | {p:.2f} [{lo:.2f}, {hi:.2f}] | "
                        f"{verdict(lo, hi, n, anchor=y == 'sb3-ppo', equivalence=claim == 'equal performance')} |")
-    out += ["", "## IQM of normalised scores across tasks", "",
-            "Normalised score = (score - initial-policy score) / (PPO's mean final score - initial-policy score), per "
-            "task (PPO = 1; the initial-policy score is the mean first-update return of all runs of the task). "
-            "Only seeds present for every task count.", "", "| variant | tasks | IQM final [95% CI] | IQM auc [95% CI] |",
-            "|---|---|---|---|"]
-    tasks = [t for t in TASKS if (t, "ppo") in s]
+    out += stability_section(s) + across_tasks_section(s)
+    return out + missing_line("runs", missing)
+
+
+def stability_section(s):
+    out = ["", "## Stability", "",
+           f"Per run: *spread*, the mean over the episodes ending in the second half of training of the standard "
+           f"deviation of the last {WINDOW} episode returns (the paper's shaded band), and *drawdown*, the largest "
+           f"fall of the {WINDOW}-episode running mean below its running maximum. P(X more stable) = P(X's value < "
+           "PPO's), rliable's probability of improvement on the negated values; the verdict on \"X is more stable "
+           "than PPO\" follows the rule above. Spread grows with the return's scale, so on a task where one arm "
+           "scores higher its spread may be larger for that reason alone: read it with the return table.", "",
+           "| task | comparison | spread X / PPO | P(X more stable), spread [95% CI] | verdict | drawdown X / PPO | "
+           "P(X more stable), drawdown [95% CI] | verdict |", "|---|---|---|---|---|---|---|---|"]
+    for task in TASKS:
+        for x in ("hjbppo", "hjbppo-consistent"):
+            if (task, x) not in s or (task, "ppo") not in s:
+                continue
+            n = min(len(s[task, x]), len(s[task, "ppo"]))
+            cells = []
+            for metric in ("spread", "drawdown"):
+                a, b = (np.array([[-g[metric]] for g in s[task, v]]) for v in (x, "ppo"))
+                p, (lo, hi) = poi(a, b)
+                cells.append(f"{-a.mean():.3g} / {-b.mean():.3g} | {p:.2f} [{lo:.2f}, {hi:.2f}] | "
+                             f"{verdict(lo, hi, n)}")
+            out.append(f"| {task} | {x} vs ppo | " + " | ".join(cells) + " |")
+    return out
+
+
+def across_tasks_section(s):
+    """rliable's probability of improvement averaged over the tasks (stratified bootstrap over seeds within tasks),
+    and the IQM of normalised scores; both over the tasks that have every variant, at the seeds all of them have."""
+    tasks = [t for t in TASKS if all((t, v) in s for v in VARIANTS[:3])]
+    out = ["", "## Across all tasks", "",
+           "P(X > PPO) averaged over the tasks: rliable's probability of improvement with X and PPO as [seeds, tasks] "
+           "score matrices, its CI from the bootstrap stratified by task; the verdict rule above, interim until all "
+           f"{len(TASKS)} tasks have all {PLANNED_SEEDS} seeds. Only the seeds every task has count (the lowest "
+           "seed numbers first). This is the test of the abstract's \"superior performance\" in general.", "",
+           "| comparison | tasks | seeds per task | metric | P(X > PPO) [95% CI] | verdict |", "|---|---|---|---|---|---|"]
+    if not tasks:
+        return out + ["", "(no task has finished runs of every variant yet)"]
+    n = min(len(s[t, v]) for t in tasks for v in VARIANTS[:3])
+
+    def matrix(variant, metric):  # [seeds, tasks]: each task's first n seeds
+        return np.array([[g[metric] for g in sorted(s[t, variant], key=lambda g: g["seed"])[:n]] for t in tasks]).T
+
+    for x in ("hjbppo", "hjbppo-consistent"):
+        for metric in ("final", "auc"):
+            p, (lo, hi) = poi(matrix(x, metric), matrix("ppo", metric))
+            word = verdict(lo, hi, n)
+            if len(tasks) < len(TASKS) and not word.startswith(("too few", "inconclusive")):
+                tasks_note = f"{len(tasks)} of {len(TASKS)} tasks"
+                word = word.replace("(interim: ", f"(interim: {tasks_note}, ") if "interim" in word else \
+                    f"{word} (interim: {tasks_note})"
+            out.append(f"| {x} vs ppo | {len(tasks)} | {n} | {metric} | {p:.2f} [{lo:.2f}, {hi:.2f}] | {word} |")
+    out += ["", "IQM of normalised scores: (score - initial-policy score) / (PPO's mean final score - initial-policy "
+            "score), per task (PPO's final = 1; the initial-policy score is the mean first-update return of all runs "
+            "of the task), interquartile mean over all seeds x tasks, CI from the stratified bootstrap.", "",
+            "| variant | tasks | seeds per task | IQM final [95% CI] | IQM auc [95% CI] |", "|---|---|---|---|---|"]
     for variant in VARIANTS[:3]:
-        if not tasks or any((t, variant) not in s for t in tasks):
-            continue
-        n = min(len(s[t, variant]) for t in tasks)
         cells = []
         for metric in ("final", "auc"):
-            cols = []
-            for t in tasks:
-                init = np.mean([g["init"] for v in VARIANTS[:3] for g in s.get((t, v), [])])
-                ppo_final = np.mean([g["final"] for g in s[t, "ppo"]])
-                cols.append([(g[metric] - init) / (ppo_final - init) for g in s[t, variant][:n]])
-            m, ci = bootstrap(np.array(cols).T, lambda x: np.array([metrics.aggregate_iqm(x)]))
+            init = np.array([np.mean([g["init"] for v in VARIANTS[:3] for g in s[t, v]]) for t in tasks])
+            ppo_final = np.array([np.mean([g["final"] for g in s[t, "ppo"]]) for t in tasks])
+            m, ci = bootstrap((matrix(variant, metric) - init) / (ppo_final - init),
+                              lambda x: np.array([metrics.aggregate_iqm(x)]))
             cells.append(f"{m[0]:.2f} [{ci[0][0]:.2f}, {ci[1][0]:.2f}]")
-        out.append(f"| {variant} | {len(tasks)} | " + " | ".join(cells) + " |")
-    if missing:
-        names = ", ".join(f"{t}/{v}/seed{k}" for t, v, k in missing)
-        out += ["", f"Unfinished or missing runs ({len(missing)}): {names}"]
-    return "\n".join(out) + "\n"
+        out.append(f"| {variant} | {len(tasks)} | {n} | " + " | ".join(cells) + " |")
+    return out
+
+
+def lambda_section(study, sweep, missing):
+    out = ["", "## Lambda sensitivity", "",
+           f"Both forms at Table 2's lambda times 1/100, 1/10 and 10, seeds {LAMBDA_SEEDS[0]}-{LAMBDA_SEEDS[-1]}; "
+           "Table 2's own lambda is the study's runs at the same seeds. Mean [95% CI] over seeds, and P(X > PPO) "
+           "against PPO's runs at the same seeds, with the verdict rule above.", "",
+           "| task | variant | lambda | seeds | final return | P(final > PPO) | area under curve | P(auc > PPO) |",
+           "|---|---|---|---|---|---|---|---|"]
+    for task in TASKS:
+        if not any(k[0] == task for k in sweep):
+            continue
+        ppo = {m: seed_scores(study.get((task, "ppo"), []), m, LAMBDA_SEEDS) for m in ("final", "auc")}
+        points = {m: lambda_points(task, study, sweep, m) for m in ("final", "auc")}
+        for variant, (lams, means, lows, highs) in points["final"].items():
+            for i, lam in enumerate(lams):
+                cells = []
+                table2 = lam == PAPER_LAMBDA_HJB[task]
+                group = study[task, variant] if table2 else sweep[task, variant, lam]
+                for metric in ("final", "auc"):
+                    _, m, lo, hi = (c[i] for c in points[metric][variant])
+                    x = seed_scores(group, metric, LAMBDA_SEEDS)
+                    p, (plo, phi) = poi(x[:, None], ppo[metric][:, None]) if len(ppo[metric]) else (np.nan, (0, 1))
+                    cells.append(f"{m:.1f} [{lo:.1f}, {hi:.1f}] | {p:.2f} [{plo:.2f}, {phi:.2f}] "
+                                 f"{verdict(plo, phi, min(len(x), len(ppo[metric])))}")
+                out.append(f"| {task} | {variant} | {lam:g}{' (Table 2)' if table2 else ''} | "
+                           f"{len(seed_scores(group, 'final', LAMBDA_SEEDS))} | " + " | ".join(cells) + " |")
+    return out + missing_line("lambda runs", missing)
+
+
+def missing_line(what, missing):
+    """One line listing the unfinished runs, grouped by cell: 'Hopper-v4/ppo seeds 1 2 3'."""
+    cells = {}
+    for *key, seed in missing:
+        cells.setdefault("/".join(k if isinstance(k, str) else f"lambda{k:g}" for k in key), []).append(seed)
+    names = "; ".join(f"{cell} seed{'s' * (len(seeds) > 1)} {' '.join(map(str, seeds))}"
+                      for cell, seeds in cells.items())
+    return ["", f"Unfinished or missing {what} ({len(missing)}): {names}"] if missing else []
 
 
 def main(argv=None):
@@ -201,24 +379,29 @@ def main(argv=None):
     p.add_argument("--results", default="results")
     args = p.parse_args(argv)
     runs, missing = load(args.results)
+    sweep, sweep_missing = load_lambda(args.results)
     if not runs:
         raise SystemExit(f"plot.py: error: no finished runs under {args.results}; run benchmarks/replicate.py first")
     figures = os.path.join(args.results, "figures")
     os.makedirs(figures, exist_ok=True)
     tasks = [t for t in TASKS if any((t, v) in runs for v in VARIANTS)]
-    curves(runs, "episodic_return", tasks, os.path.join(figures, "rewards_grid.png"), "return (50-episode mean)")
-    for task in tasks:
-        curves(runs, "episodic_return", [task], os.path.join(figures, f"rewards_{task}.png"),
-               "return (50-episode mean)")
-    for form in ("paper", "consistent"):
-        curves(runs, f"mse_f_{form}", tasks, os.path.join(figures, f"hjb_loss_{form}.png"), f"MSE_f ({form} form)",
-               log=True, variants=VARIANTS[:3])
-    curves(runs, "mse_u", tasks, os.path.join(figures, "bellman_loss.png"), "MSE_u", log=True)
-    summary = table(runs, missing)
+    reward = "return (50-episode mean)"
+    drawn = {"rewards_grid.png": curves(runs, "episodic_return", tasks, reward, zoom=True)}
+    drawn.update({f"rewards_{t}.png": curves(runs, "episodic_return", [t], reward, zoom=True) for t in tasks})
+    drawn.update({f"hjb_loss_{form}.png": curves(runs, f"mse_f_{form}", tasks, f"MSE_f ({form} form)", log=True,
+                                                 variants=VARIANTS[:3]) for form in ("paper", "consistent")})
+    drawn["bellman_loss.png"] = curves(runs, "mse_u", tasks, "MSE_u", log=True)
+    drawn.update({f"lambda_{t}.png": lambda_figure(t, runs, sweep) for t in TASKS
+                  if any(k[0] == t for k in sweep)})
+    for name, fig in drawn.items():
+        fig.savefig(os.path.join(figures, name), dpi=110)
+        plt.close(fig)
+    summary = "\n".join(table(runs, missing) + lambda_section(runs, sweep, sweep_missing)) + "\n"
     with open(os.path.join(args.results, "summary.md"), "w") as f:
         f.write(summary)
     print(summary)
-    print(f"figures in {figures}; {sum(map(len, runs.values()))} finished runs, {len(missing)} unfinished")
+    print(f"figures in {figures}; {sum(map(len, runs.values()))} finished study runs, {len(missing)} unfinished; "
+          f"{sum(map(len, sweep.values()))} finished lambda runs, {len(sweep_missing)} unfinished")
 
 
 if __name__ == "__main__":

@@ -6,6 +6,9 @@
 Variants: ppo (--lambda-hjb 0), hjbppo (Table 2 lambda, eq. (6) as printed), hjbppo-consistent (Table 2 lambda,
 --hjb-form consistent), and sb3-ppo (Stable-Baselines3's PPO with its defaults, benchmarks/sb3_ppo.py; run only
 on --sb3-tasks, as an anchor for "--lambda-hjb 0 is the paper's PPO").
+After the study's runs come the lambda-sensitivity runs: both HJBPPO forms on --lambda-tasks with lambda = Table 2's
+times each of --lambda-factors, seeds --lambda-seeds, in results/lambda/<task>/<variant>/lambda<value>/seed<k>/
+(by default those of the three in --tasks; `--lambda-tasks` with no task skips them).
 
 Engines: `--engine batched` (the default) trains the seeds of one (task, variant) together, in batches of up to
 --batch-seeds, through benchmarks/batched.py (seed k of a batch equals `hjbppo.py --seed k` up to float rounding);
@@ -30,6 +33,7 @@ TASKS = ("HalfCheetah-v4", "Ant-v4", "Reacher-v4", "Swimmer-v4", "InvertedDouble
 VARIANT_FLAGS = {"ppo": ["--lambda-hjb", "0"], "hjbppo": [], "hjbppo-consistent": ["--hjb-form", "consistent"]}
 VARIANTS = (*VARIANT_FLAGS, "sb3-ppo")
 SB3_TASKS = ("HalfCheetah-v4", "Reacher-v4")
+LAMBDA_TASKS = ("HalfCheetah-v4", "Reacher-v4", "Hopper-v4")  # one per claim group with a large Table 2 lambda
 
 
 def parse_args(argv=None):
@@ -40,6 +44,11 @@ def parse_args(argv=None):
     p.add_argument("--sb3-tasks", nargs="*", default=list(SB3_TASKS), help="the tasks sb3-ppo runs on")
     p.add_argument("--seeds", nargs="+", type=int, default=list(range(1, 11)))
     p.add_argument("--total-timesteps", type=int, default=1_000_000)
+    p.add_argument("--lambda-tasks", nargs="*", default=None,
+                   help=f"the lambda-sensitivity tasks (default: those of {', '.join(LAMBDA_TASKS)} in --tasks)")
+    p.add_argument("--lambda-factors", nargs="+", type=float, default=[0.01, 0.1, 10.0],
+                   help="lambda-sensitivity runs: multiples of Table 2's lambda")
+    p.add_argument("--lambda-seeds", nargs="+", type=int, default=list(range(1, 6)))
     p.add_argument("--results", default="results", help="where the runs go (relative: to the current directory)")
     p.add_argument("--checkpoint-every", type=int, default=10, help="hjbppo updates between checkpoints")
     p.add_argument("--engine", choices=("batched", "hjbppo"), default="batched", help="batched: benchmarks/batched.py")
@@ -54,48 +63,71 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     if args.workers < 1 or args.total_timesteps < 2048 or args.checkpoint_every < 1 or args.batch_seeds < 1:
         p.error("--workers, --batch-seeds and --checkpoint-every must be >= 1, --total-timesteps >= 2048 (one rollout)")
+    if args.lambda_tasks is None:
+        args.lambda_tasks = [t for t in LAMBDA_TASKS if t in args.tasks]
+    unknown = [t for t in (*args.tasks, *args.sb3_tasks, *args.lambda_tasks) if t not in TASKS]
+    if unknown:
+        p.error(f"unknown task {unknown[0]}; pick from {', '.join(TASKS)}")
+    if any(f <= 0 for f in args.lambda_factors):
+        p.error("--lambda-factors must be > 0 (lambda 0 is the ppo variant)")
     return args
 
 
+def lambdas(args):
+    """The lambda-sensitivity cells: (task, variant, lambda) for both HJBPPO forms."""
+    sys.path.insert(0, ROOT)
+    from hjbppo import PAPER_LAMBDA_HJB
+
+    return [(task, variant, float(f"{PAPER_LAMBDA_HJB[task] * f:.6g}")) for task in args.lambda_tasks
+            for variant in ("hjbppo", "hjbppo-consistent") for f in args.lambda_factors]
+
+
 def grid(args):
-    """The jobs, as (task, variant, seeds). One seed each (seed-major order, so that a partial sweep covers every
-    (task, variant) with its first seeds), except with --engine batched, where each (task, variant)'s seeds form
-    near-equal batches of at most --batch-seeds, fixed by --seeds alone; a batch lists only its unfinished seeds
-    (those without eval.json), so what is done is never redone."""
-    cells = [(task, variant) for task in args.tasks for variant in args.variants
+    """The jobs, as (task, variant, seeds, lambda); lambda None: Table 2's (or 0 for ppo). One seed each (seed-major
+    order, so that a partial sweep covers every (task, variant) with its first seeds), except with --engine batched,
+    where each cell's seeds form near-equal batches of at most --batch-seeds, fixed by the seeds alone; a batch lists
+    only its unfinished seeds (those without eval.json), so what is done is never redone. The study's jobs come
+    first, then the lambda-sensitivity ones."""
+    cells = [(task, variant, None) for task in args.tasks for variant in args.variants
              if variant != "sb3-ppo" or task in args.sb3_tasks]
+    return jobs_of(cells, args.seeds, args) + jobs_of(lambdas(args), args.lambda_seeds, args)
+
+
+def jobs_of(cells, seeds, args):
     if args.engine == "hjbppo":
-        return [(task, variant, [seed]) for seed in args.seeds for task, variant in cells]
-    jobs = [(task, variant, [seed]) for seed in args.seeds for task, variant in cells if variant == "sb3-ppo"]
-    n = -(-len(args.seeds) // args.batch_seeds)  # batches per cell; each cell's first batch comes first
+        return [(task, variant, [seed], lam) for seed in seeds for task, variant, lam in cells]
+    jobs = [(task, variant, [seed], lam) for seed in seeds for task, variant, lam in cells if variant == "sb3-ppo"]
+    n = -(-len(seeds) // args.batch_seeds)  # batches per cell; each cell's first batch comes first
     for i in range(n):
-        for task, variant in (c for c in cells if c[1] != "sb3-ppo"):
-            chunk = args.seeds[i * len(args.seeds) // n:(i + 1) * len(args.seeds) // n]
-            todo = [s for s in chunk if not finished(args.results, task, variant, s)]
-            jobs += [(task, variant, todo)] if todo else [(task, variant, chunk)]
+        for task, variant, lam in (c for c in cells if c[1] != "sb3-ppo"):
+            chunk = seeds[i * len(seeds) // n:(i + 1) * len(seeds) // n]
+            todo = [s for s in chunk if not finished(args.results, task, variant, s, lam)]
+            jobs += [(task, variant, todo if todo else chunk, lam)]
     return jobs
 
 
-def finished(results, task, variant, seed):
-    return os.path.exists(os.path.join(run_dir_of(results, task, variant, seed), "eval.json"))
+def finished(results, task, variant, seed, lam=None):
+    return os.path.exists(os.path.join(run_dir_of(results, task, variant, seed, lam), "eval.json"))
 
 
-def run_dir_of(results, task, variant, seed):
-    return os.path.join(results, task, variant, f"seed{seed}")
+def run_dir_of(results, task, variant, seed, lam=None):
+    cell = (task, variant) if lam is None else ("lambda", task, variant, f"lambda{lam:g}")
+    return os.path.join(results, *cell, f"seed{seed}")
 
 
-def run_one(task, variant, seeds, total_timesteps, results, checkpoint_every=10, engine="batched"):
+def run_one(task, variant, seeds, lam, total_timesteps, results, checkpoint_every=10, engine="batched"):
     """Finish one job (skip, resume or start it); return (status, seconds, last line). Runs on a worker or a node."""
-    if all(finished(results, task, variant, s) for s in seeds):
+    if all(finished(results, task, variant, s, lam) for s in seeds):
         return "skipped", 0.0, "already finished"
-    run_dir = run_dir_of(results, task, variant, seeds[0])
+    run_dir = run_dir_of(results, task, variant, seeds[0], lam)
+    flags = VARIANT_FLAGS[variant] + ([] if lam is None else ["--lambda-hjb", f"{lam:g}"])
     if variant != "sb3-ppo" and engine == "batched":
         cell = os.path.dirname(run_dir)
         if not os.path.exists(batched_checkpoint(cell, seeds)):  # killed before its first checkpoint: over again
             for s in seeds:
-                shutil.rmtree(run_dir_of(results, task, variant, s), ignore_errors=True)
+                shutil.rmtree(run_dir_of(results, task, variant, s, lam), ignore_errors=True)
         cmd = [os.path.join(HERE, "batched.py"), "--seeds", *map(str, seeds), "--run-dir", cell, "--env-id", task,
-               *VARIANT_FLAGS[variant], "--total-timesteps", str(total_timesteps), "--torch-threads", "1",
+               *flags, "--total-timesteps", str(total_timesteps), "--torch-threads", "1",
                "--checkpoint-every", str(checkpoint_every)]
     elif variant == "sb3-ppo":
         shutil.rmtree(run_dir, ignore_errors=True)
@@ -105,14 +137,14 @@ def run_one(task, variant, seeds, total_timesteps, results, checkpoint_every=10,
         cmd = [os.path.join(ROOT, "hjbppo.py"), "--resume", run_dir, "--total-timesteps", str(total_timesteps)]
     else:
         shutil.rmtree(run_dir, ignore_errors=True)  # a run killed before its first checkpoint starts over
-        cmd = [os.path.join(ROOT, "hjbppo.py"), "--env-id", task, *VARIANT_FLAGS[variant], "--seed", str(seeds[0]),
+        cmd = [os.path.join(ROOT, "hjbppo.py"), "--env-id", task, *flags, "--seed", str(seeds[0]),
                "--total-timesteps", str(total_timesteps), "--run-dir", os.path.dirname(run_dir),
                "--run-name", os.path.basename(run_dir), "--torch-threads", "1", "--checkpoint-every", str(checkpoint_every)]
     t0 = time.time()
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
     proc = subprocess.run([sys.executable, *cmd], capture_output=True, text=True, env=env, check=False)
     lines = (proc.stdout + proc.stderr).strip().splitlines() or ["(no output)"]
-    ok = proc.returncode == 0 and all(finished(results, task, variant, s) for s in seeds)
+    ok = proc.returncode == 0 and all(finished(results, task, variant, s, lam) for s in seeds)
     return ("done" if ok else f"failed (exit {proc.returncode})"), time.time() - t0, lines[-1]
 
 
@@ -123,9 +155,9 @@ def batched_checkpoint(cell, seeds):
     return batched.checkpoint_path(cell, seeds)
 
 
-def job_name(task, variant, seeds):
-    return f"{task}/{variant}/seed{seeds[0]}" if len(seeds) == 1 else \
-        f"{task}/{variant}/seeds {' '.join(map(str, seeds))}"
+def job_name(task, variant, seeds, lam=None):
+    cell = f"{task}/{variant}" if lam is None else f"lambda/{task}/{variant}/lambda{lam:g}"
+    return f"{cell}/seed{seeds[0]}" if len(seeds) == 1 else f"{cell}/seeds {' '.join(map(str, seeds))}"
 
 
 def report(results_iter, total):
@@ -159,9 +191,9 @@ def run_slurm(runs, args):
     executor.update_parameters(timeout_min=args.time_min, cpus_per_task=args.cpus_per_run, mem_gb=args.mem_gb,
                                slurm_array_parallelism=args.array_parallelism, name="hjbppo-replicate",
                                **({"slurm_partition": args.partition} if args.partition else {}))
-    tasks, variants, seeds = zip(*runs)
+    tasks, variants, seeds, lams = zip(*runs)
     n = len(runs)
-    jobs = executor.map_array(run_one, tasks, variants, seeds, [args.total_timesteps] * n, [args.results] * n,
+    jobs = executor.map_array(run_one, tasks, variants, seeds, lams, [args.total_timesteps] * n, [args.results] * n,
                               [args.checkpoint_every] * n, [args.engine] * n)
     print(f"submitted {n} runs as SLURM job array {jobs[0].job_id.split('_')[0]}", flush=True)
 

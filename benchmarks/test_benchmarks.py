@@ -17,7 +17,8 @@ sys.path.insert(0, HERE)
 import plot  # noqa: E402
 import reacher_dip  # noqa: E402
 
-TINY = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--seeds", "1", "--total-timesteps", "2048"]
+TINY = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--seeds", "1", "--total-timesteps", "2048",
+        "--lambda-tasks"]
 TIMING = {"sps", "rollout_s", "update_s"}
 
 
@@ -64,7 +65,7 @@ def test_slurm_launcher_gives_the_local_launchers_results(local_results, tmp_pat
 
 
 def test_killed_sweep_rerun_finishes_every_run_once(tmp_path):
-    argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--seeds", "1", "--total-timesteps", "16384",
+    argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--seeds", "1", "--lambda-tasks", "--total-timesteps", "16384",
             "--checkpoint-every", "2", "--results", str(tmp_path), "--workers", "2"]
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "replicate.py"), *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
@@ -166,6 +167,70 @@ def test_plot_draws_a_partial_sweep_and_lists_what_is_missing(local_results, tmp
     assert all((results / "figures" / f).stat().st_size > 10_000 for f in figures)
     summary = (results / "summary.md").read_text()
     missing = next(line for line in summary.splitlines() if line.startswith("Unfinished or missing runs"))
-    assert "Reacher-v4/hjbppo/seed2" in missing and "HalfCheetah-v4/ppo/seed1" in missing  # unfinished; never run
-    assert "Reacher-v4/hjbppo/seed1," not in missing + ","
+    assert "Reacher-v4/hjbppo seeds 2 3 4" in missing and "HalfCheetah-v4/ppo seeds 1 2 3" in missing  # unfinished
+    assert "Reacher-v4/hjbppo seeds 1 " not in missing and "Reacher-v4/ppo seeds 2 " in missing  # never run
     assert "| Reacher-v4 | hjbppo | 1 |" in summary  # the unfinished seed does not count
+
+
+def synthetic_run(steps, returns, last_step, seed=1):
+    """A run as plot.load returns it, from hand-made episode ends and returns (progress: one row at the end)."""
+    return {"seed": seed, "eval": 0.0, "episodes": {"global_step": np.asarray(steps, float),
+                                                    "episodic_return": np.asarray(returns, float)},
+            "progress": {"global_step": np.array([last_step], float), "episodic_return": np.array([returns[0]], float)}}
+
+
+def test_final_return_counts_only_the_episodes_of_the_last_100k_steps():
+    steps = np.arange(1000, 300_001, 1000)  # an episode every 1000 steps, return = its end step / 1000
+    got = plot.scores(synthetic_run(steps, steps / 1000, last_step=300_000))["final"]
+    assert got == pytest.approx(np.mean(np.arange(201, 301)))  # steps 201k..300k; the one at exactly 200k is out
+
+
+def test_stability_metrics_by_a_slow_loop():
+    rng = np.random.default_rng(0)
+    returns = np.cumsum(rng.normal(size=300))
+    steps = np.arange(1, 301) * 1000
+    got = plot.stability(synthetic_run(steps, returns, last_step=300_000))
+    spreads = [np.std(returns[i - 49:i + 1]) for i in range(49, 300) if steps[i] > 150_000]
+    means = [np.mean(returns[i - 49:i + 1]) for i in range(49, 300)]
+    falls = [max(means[:j + 1]) - means[j] for j in range(len(means))]
+    assert got["spread"] == pytest.approx(np.mean(spreads)) and got["drawdown"] == pytest.approx(max(falls))
+    assert plot.drawdown(np.array([1.0, 3.0, 2.0, 5.0, 1.5, 4.0])) == 3.5  # 5 down to 1.5
+
+
+def test_across_task_probability_is_the_mean_of_the_per_task_ones():
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(size=(6, 4)) + [0, 1, 2, 0], rng.normal(size=(6, 4))  # [seeds, tasks]
+    by_hand = np.mean([np.mean([1.0 if a > b else 0.5 if a == b else 0.0 for a in x[:, t] for b in y[:, t]])
+                       for t in range(4)])
+    p, (lo, hi) = plot.poi(x, y)
+    assert p == pytest.approx(by_hand) and lo < p < hi
+
+
+def test_reward_figure_draws_the_seed_means_of_the_csvs(local_results):
+    (run,) = plot.load(local_results)[0][("Reacher-v4", "ppo")]
+    rows = read_csv(os.path.join(local_results, "Reacher-v4", "ppo", "seed1", "progress.csv"))
+    other = {**run, "seed": 2, "progress": {**run["progress"], "episodic_return": run["progress"]["episodic_return"] + 3}}
+    fig = plot.curves({("Reacher-v4", "ppo"): [run, other]}, "episodic_return", ["Reacher-v4"], "return", zoom=True)
+    (line,) = fig.axes[0].lines
+    expected = [(float(r["global_step"]), float(r["episodic_return"]) + 1.5) for r in rows]  # mean of r and r + 3
+    np.testing.assert_allclose(line.get_xydata(), expected, rtol=1e-6)
+    assert line.get_label() == "PPO (lambda 0) (n=2)"
+
+
+def test_lambda_runs_go_to_their_own_cells_and_into_the_summary(tmp_path):
+    argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "--seeds", "1", "--lambda-seeds", "1", "--lambda-factors",
+            "0.1", "--total-timesteps", "2048", "--results", str(tmp_path)]
+    proc = sweep(*argv, timeout=600)
+    assert proc.returncode == 0 and "3/3 jobs complete" in proc.stdout, proc.stdout + proc.stderr
+    for variant in ("hjbppo", "hjbppo-consistent"):
+        with open(tmp_path / "lambda" / "Reacher-v4" / variant / "lambda0.1" / "seed1" / "config.json") as f:
+            config = json.load(f)
+        form = "consistent" if variant.endswith("consistent") else "paper"
+        assert config["lambda_hjb"] == 0.1 and config["args"]["hjb_form"] == form
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "plot.py"), "--results", str(tmp_path)],
+                          capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "figures" / "lambda_Reacher-v4.png").stat().st_size > 10_000
+    summary = (tmp_path / "summary.md").read_text()
+    assert "| Reacher-v4 | hjbppo | 0.1 | 1 |" in summary and "| Reacher-v4 | hjbppo-consistent | 0.1 | 1 |" in summary
+    assert "Reacher-v4/hjbppo/lambda0.01 seeds 1 2 3 4 5" in summary  # planned by default, not run here
