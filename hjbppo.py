@@ -384,7 +384,7 @@ def check_machine(args):  # what the machine must offer (device, renderer, wandb
             fail(f"--capture-video cannot render {args.env_id} ({type(e).__name__}: {str(e).splitlines()[0][:80]}); "
                  "install moviepy and libegl1 (MUJOCO_GL=egl) or libosmesa6 (MUJOCO_GL=osmesa), see README")
     if args.env_id.endswith("-v4") and args.env_id[:-1] + "5" in gym.envs.registry and not (args.resume or args.eval):
-        print(f"note: {args.env_id} is the paper's version; Gymnasium also has {args.env_id[:-1]}5 (README)")
+        print(f"note: {args.env_id} is the paper's version; Gymnasium also has {args.env_id[:-1]}5 (docs/usage.md)")
     return args
 
 
@@ -438,14 +438,14 @@ def numpy_policy_mean(agent):  # speed trick for agent.mean(x).numpy(): ~6 us a 
               for m in agent.actor_mean if isinstance(m, nn.Linear)]
     shift = agent.obs_mean.cpu().numpy().copy() if agent.norm_obs else 0.0
     scale = torch.rsqrt(agent.obs_var + 1e-8).cpu().numpy() if agent.norm_obs else 1.0
+    return lambda x: numpy_mlp(x, layers, shift, scale)
 
-    def mean(x):
-        h = (x - shift) * scale
-        for weight, bias in layers[:-1]:
-            h = np.tanh(h @ weight + bias)
-        return h @ layers[-1][0] + layers[-1][1]
 
-    return mean
+def numpy_mlp(x, layers, shift, scale):  # the actor's tanh MLP on numpy arrays (the seed-batched engine's too)
+    h = (x - shift) * scale
+    for weight, bias in layers[:-1]:
+        h = np.tanh(h @ weight + bias)
+    return h @ layers[-1][0] + layers[-1][1]
 
 
 def update_running_moments(mean, var, count, batch):  # merge a batch in (Chan et al.'s parallel formula)

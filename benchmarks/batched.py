@@ -131,14 +131,7 @@ class StackedAgent(nn.Module):
                   for w, b in self.layers("actor_mean")]
         shift = self.obs_mean.cpu().numpy()[:, None].copy() if self.norm_obs else 0.0
         scale = torch.rsqrt(self.obs_var + 1e-8).cpu().numpy()[:, None] if self.norm_obs else 1.0
-
-        def mean(x):
-            h = (x - shift) * scale
-            for weight, bias in layers[:-1]:
-                h = np.tanh(h @ weight + bias)
-            return h @ layers[-1][0] + layers[-1][1]
-
-        return mean
+        return lambda x: hjbppo.numpy_mlp(x, layers, shift, scale)
 
 
 def make_optimizer(agent, args):

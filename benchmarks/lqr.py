@@ -9,7 +9,8 @@ the full state x, so unlike MuJoCo's observations, x really is the state of eq. 
 Why these numbers:
 - A = [[0.2, 1], [0, -0.5]]: one unstable mode (growth 0.2/s) and one stable one. Unstable, so that doing nothing
   is costly and the optimal controller has something to do; lightly so, so that the untrained policy's returns stay
-  moderate (the state grows at most e^2 ~ 7x over an episode).
+  moderate. A is non-normal, so the growth over an episode (10 s) exceeds e^2: with u = 0 the state's norm grows up
+  to 12.9x (||expm(10 A)||), and from (1, 1) x_1 reaches 17.9.
 - B = [0, 1]': one actuator on the second coordinate; (A, B) is controllable.
 - Q = I, R = 0.1: state and effort both count, so the optimal gain is neither tiny nor bang-bang.
 - Starts uniform in [-1, 1]^2; episodes truncate after 200 steps (10 s); the action bound |u| <= 20 is about

@@ -263,8 +263,8 @@ def table(runs, missing):
         if (task, x) in s and (task, y) in s:
             p, (lo, hi) = poi(np.array([[g[metric]] for g in s[task, x]]), np.array([[g[metric]] for g in s[task, y]]))
             n = min(len(s[task, x]), len(s[task, y]))
-            out.append(f"| {task} | {claim} | {metric} | {x} > {y} | {p:.2f} [{lo:.2f}, {hi:.2f}] | "
-                       f"{verdict(lo, hi, n, anchor=y == 'sb3-ppo', equivalence=claim == 'equal performance')} |")
+            word = verdict(lo, hi, n, anchor=y == "sb3-ppo", equivalence=claim == "equal performance")
+            out.append(f"| {task} | {claim} | {metric} | {x} > {y} | {p:.2f} [{lo:.2f}, {hi:.2f}] | {word} |")
     out += stability_section(s) + across_tasks_section(s)
     return out + missing_line("runs", missing)
 

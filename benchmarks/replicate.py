@@ -15,7 +15,7 @@ Engines: `--engine batched` (the default) trains the seeds of one (task, variant
 `--engine hjbppo` runs each seed as its own hjbppo.py process. Either way a job is one process with one torch thread,
 writing results/<task>/<variant>/seed<k>/. Running the same command again continues: a seed with eval.json is done
 and skipped, a batch or run with a checkpoint resumes (every --checkpoint-every updates, 10 by default), anything
-else starts over. An sb3-ppo run is one seed per job; it has no resume and starts over.
+else starts over. An sb3-ppo run is one seed per job and resumes the same way (benchmarks/sb3_ppo.py).
 A failed job is reported with its last line and the sweep goes on; the exit status is 1 if any job failed.
 """
 import argparse
@@ -40,7 +40,7 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=list(TASKS))
-    p.add_argument("--variants", nargs="+", default=list(VARIANT_FLAGS), choices=VARIANTS)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     p.add_argument("--sb3-tasks", nargs="*", default=list(SB3_TASKS), help="the tasks sb3-ppo runs on")
     p.add_argument("--seeds", nargs="+", type=int, default=list(range(1, 11)))
     p.add_argument("--total-timesteps", type=int, default=1_000_000)
@@ -50,7 +50,7 @@ def parse_args(argv=None):
                    help="lambda-sensitivity runs: multiples of Table 2's lambda")
     p.add_argument("--lambda-seeds", nargs="+", type=int, default=list(range(1, 6)))
     p.add_argument("--results", default="results", help="where the runs go (relative: to the current directory)")
-    p.add_argument("--checkpoint-every", type=int, default=10, help="hjbppo updates between checkpoints")
+    p.add_argument("--checkpoint-every", type=int, default=10, help="updates between checkpoints")
     p.add_argument("--engine", choices=("batched", "hjbppo"), default="batched", help="batched: benchmarks/batched.py")
     p.add_argument("--batch-seeds", type=int, default=16, help="batched: the most seeds one job trains together")
     p.add_argument("--launcher", choices=("local", "slurm"), default="local")
@@ -96,14 +96,14 @@ def grid(args):
 def jobs_of(cells, seeds, args):
     if args.engine == "hjbppo":
         return [(task, variant, [seed], lam) for seed in seeds for task, variant, lam in cells]
-    jobs = [(task, variant, [seed], lam) for seed in seeds for task, variant, lam in cells if variant == "sb3-ppo"]
+    jobs = []
     n = -(-len(seeds) // args.batch_seeds)  # batches per cell; each cell's first batch comes first
     for i in range(n):
         for task, variant, lam in (c for c in cells if c[1] != "sb3-ppo"):
             chunk = seeds[i * len(seeds) // n:(i + 1) * len(seeds) // n]
             todo = [s for s in chunk if not finished(args.results, task, variant, s, lam)]
             jobs += [(task, variant, todo if todo else chunk, lam)]
-    return jobs
+    return jobs + [(task, variant, [seed], lam) for seed in seeds for task, variant, lam in cells if variant == "sb3-ppo"]
 
 
 def finished(results, task, variant, seed, lam=None):
@@ -120,7 +120,7 @@ def run_one(task, variant, seeds, lam, total_timesteps, results, checkpoint_ever
     if all(finished(results, task, variant, s, lam) for s in seeds):
         return "skipped", 0.0, "already finished"
     run_dir = run_dir_of(results, task, variant, seeds[0], lam)
-    flags = VARIANT_FLAGS[variant] + ([] if lam is None else ["--lambda-hjb", f"{lam:g}"])
+    flags = VARIANT_FLAGS.get(variant, []) + ([] if lam is None else ["--lambda-hjb", f"{lam:g}"])
     if variant != "sb3-ppo" and engine == "batched":
         cell = os.path.dirname(run_dir)
         if not os.path.exists(batched_checkpoint(cell, seeds)):  # killed before its first checkpoint: over again
@@ -130,9 +130,11 @@ def run_one(task, variant, seeds, lam, total_timesteps, results, checkpoint_ever
                *flags, "--total-timesteps", str(total_timesteps), "--torch-threads", "1",
                "--checkpoint-every", str(checkpoint_every)]
     elif variant == "sb3-ppo":
-        shutil.rmtree(run_dir, ignore_errors=True)
+        if not os.path.exists(os.path.join(run_dir, "checkpoint.zip")):  # killed before its first checkpoint
+            shutil.rmtree(run_dir, ignore_errors=True)
         cmd = [os.path.join(HERE, "sb3_ppo.py"), "--env-id", task, "--seed", str(seeds[0]),
-               "--total-timesteps", str(total_timesteps), "--run-dir", run_dir]
+               "--total-timesteps", str(total_timesteps), "--run-dir", run_dir, "--checkpoint-every",
+               str(checkpoint_every)]
     elif os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
         cmd = [os.path.join(ROOT, "hjbppo.py"), "--resume", run_dir, "--total-timesteps", str(total_timesteps)]
     else:
@@ -216,7 +218,12 @@ def main(argv=None):
     runs = grid(args)
     print(f"{len(runs)} jobs ({sum(len(r[2]) for r in runs)} runs) of {args.total_timesteps} steps into "
           f"{args.results} ({args.launcher}, engine {args.engine})", flush=True)
-    failures = (run_local if args.launcher == "local" else run_slurm)(runs, args)
+    try:
+        failures = (run_local if args.launcher == "local" else run_slurm)(runs, args)
+    except OSError as e:  # the sweep's own files (a run's are its own process's): submitit's, the results tree
+        print(f"replicate.py: error: cannot write {e.filename or args.results} ({e.strerror or e}); once that is "
+              "fixed, the same command continues", file=sys.stderr)
+        return 1
     print(f"finished: {len(runs) - len(failures)}/{len(runs)} jobs complete, {len(failures)} failed")
     for line in failures:
         print("  " + line)

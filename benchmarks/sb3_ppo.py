@@ -2,15 +2,21 @@
 
     python benchmarks/sb3_ppo.py --env-id HalfCheetah-v4 --seed 1 --run-dir results/HalfCheetah-v4/sb3-ppo/seed1
 
-`PPO("MlpPolicy", make_vec_env(env_id, seed=seed), seed=seed)`, one torch thread. Writes config.json,
-progress.csv (hjbppo's columns that SB3 has: its train/ losses after each update; SB3's approx_kl is the mean
-over the last epoch's minibatches, hjbppo's over all epochs', so SB3's reads higher), episodes.csv (from SB3's
-Monitor), model.zip and eval.json (the deterministic policy over 10 episodes, seeded as hjbppo's evaluation).
-A run has no resume: the sweep starts an unfinished one over.
+`PPO("MlpPolicy", make_vec_env(env_id, seed=seed), seed=seed)`, one torch thread, for hjbppo's number of steps:
+the whole rollouts in --total-timesteps (488 x 2048 = 999,424 of 1M; SB3 alone would round up to 489). Writes
+config.json, progress.csv (hjbppo's columns that SB3 has: its train/ losses after each update; SB3's approx_kl is
+the mean over the last epoch's minibatches, hjbppo's over all epochs', so SB3's reads higher), episodes.csv (from
+SB3's Monitor), model.zip and eval.json (the deterministic policy over 10 episodes, seeded as hjbppo's evaluation).
+
+Every --checkpoint-every updates it writes checkpoint.zip (SB3's own save: networks, Adam, step count, plus the
+update count and the last 50 returns). The same command on a run directory with a checkpoint resumes it, as
+`hjbppo.py --resume` does: the log rows after the checkpoint are dropped and redone, and the envs start fresh
+episodes, reset with seed + steps (SB3 does not save its envs).
 """
 import argparse
 import csv
 import importlib.metadata
+import io
 import json
 import os
 import sys
@@ -45,8 +51,11 @@ class EpisodeLog(BaseCallback):
         return True
 
 
+NOT_SAVED = ["files", "progress", "episode_log", "checkpoint_every", "run_dir"]  # open files and per-process settings
+
+
 class LoggedPPO(PPO):
-    """SB3's PPO, unchanged, plus one progress row after each update (SB3's own train/ values)."""
+    """SB3's PPO, unchanged, plus one progress row after each update (SB3's own train/ values) and checkpoints."""
 
     def train(self):
         super().train()
@@ -59,6 +68,20 @@ class LoggedPPO(PPO):
                                 v["train/learning_rate"]))
         for f in self.files:
             f.flush()
+        if self.checkpoint_every and self.update_count % self.checkpoint_every == 0:
+            # the rollout buffer is spent: this is an update boundary, as hjbppo's checkpoints are
+            self.recent_returns = list(recent)
+            self.save(buffer := io.BytesIO(), exclude=NOT_SAVED)
+            hjbppo.save_file(os.path.join(self.run_dir, "checkpoint.zip"), buffer.getvalue())
+
+
+def trim(path, column, last):
+    """Keep the header and the complete rows whose `column` is at most `last` (those the checkpoint covers)."""
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    keep = [rows[0]] + [r for r in rows[1:] if len(r) == len(rows[0]) and float(r[rows[0].index(column)]) <= last]
+    csv.writer(text := io.StringIO()).writerows(keep)
+    hjbppo.save_file(path, text.getvalue().encode())
 
 
 def evaluate(model, env_id, episodes, seed):
@@ -83,25 +106,57 @@ def main(argv=None):
     p.add_argument("--total-timesteps", type=int, default=1_000_000)
     p.add_argument("--run-dir", required=True)
     p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--checkpoint-every", type=int, default=10, help="updates between checkpoints (0: none)")
     args = p.parse_args(argv)
+    if args.total_timesteps < 2048 or args.checkpoint_every < 0:
+        p.error("--total-timesteps must be >= 2048 (one rollout) and --checkpoint-every >= 0")
     torch.set_num_threads(1)
-    os.makedirs(args.run_dir)
-    versions = {name: importlib.metadata.version(name) for name in ("stable_baselines3", "torch", "gymnasium",
-                                                                   "mujoco", "numpy")}
-    with open(os.path.join(args.run_dir, "config.json"), "w") as f:
-        json.dump({"args": {**vars(args), "algorithm": "stable-baselines3 PPO, MlpPolicy, defaults"},
-                   "versions": versions}, f, indent=2)
-    model = LoggedPPO("MlpPolicy", make_vec_env(args.env_id, n_envs=1, seed=args.seed), seed=args.seed, device="cpu")
-    model.files = [open(os.path.join(args.run_dir, name), "w", newline="") for name in ("progress.csv",
+    steps = args.total_timesteps // 2048 * 2048  # whole rollouts, as hjbppo.py trains
+    checkpoint = os.path.join(args.run_dir, "checkpoint.zip")
+    resumed = os.path.exists(checkpoint)
+    try:
+        train(args, steps, checkpoint, resumed)
+    except OSError as e:  # a full disk: one line; the last checkpoint is whole, the same command resumes
+        hjbppo.fail(f"cannot write {e.filename or args.run_dir} ({e.strerror or e}); once that is fixed, the same "
+                    "command resumes", code=1)
+
+
+def train(args, steps, checkpoint, resumed):
+    if resumed:
+        with open(os.path.join(args.run_dir, "config.json")) as f:
+            saved = json.load(f)["args"]
+        if any(saved[k] != getattr(args, k) for k in ("env_id", "seed", "total_timesteps")):
+            hjbppo.fail(f"{args.run_dir} holds a run of other arguments ({saved}); pick another --run-dir")
+        env = make_vec_env(args.env_id, n_envs=1, seed=args.seed)
+        model = LoggedPPO.load(checkpoint, env=env, device="cpu")
+        model.set_random_seed(args.seed + model.num_timesteps)  # fresh episodes, seeded as hjbppo.py's resume
+        for name, column, last in (("progress.csv", "update", model.update_count),
+                                   ("episodes.csv", "global_step", model.num_timesteps)):
+            trim(os.path.join(args.run_dir, name), column, last)
+        print(f"resuming {args.run_dir} at update {model.update_count}, step {model.num_timesteps}")
+    else:
+        hjbppo.make_run_dir(args.run_dir, "--run-dir")
+        versions = {name: importlib.metadata.version(name) for name in ("stable_baselines3", "torch", "gymnasium",
+                                                                       "mujoco", "numpy")}
+        config = {"args": {**vars(args), "algorithm": "stable-baselines3 PPO, MlpPolicy, defaults"}, "steps": steps,
+                  "versions": versions}
+        hjbppo.save_file(os.path.join(args.run_dir, "config.json"), json.dumps(config, indent=2).encode())
+        model = LoggedPPO("MlpPolicy", make_vec_env(args.env_id, n_envs=1, seed=args.seed), seed=args.seed,
+                          device="cpu")
+    model.run_dir, model.checkpoint_every = args.run_dir, args.checkpoint_every
+    model.files = [open(os.path.join(args.run_dir, name), "a", newline="") for name in ("progress.csv",
                                                                                          "episodes.csv")]
     model.progress, episodes = (csv.writer(f) for f in model.files)
-    model.progress.writerow(COLUMNS)
-    episodes.writerow(("global_step", "episodic_return", "episodic_length"))
+    if not resumed:
+        model.progress.writerow(COLUMNS)
+        episodes.writerow(("global_step", "episodic_return", "episodic_length"))
     model.episode_log = EpisodeLog(episodes)
-    model.learn(args.total_timesteps, callback=model.episode_log)
+    model.episode_log.recent.extend(getattr(model, "recent_returns", []))
+    model.learn(steps - model.num_timesteps, callback=model.episode_log, reset_num_timesteps=not resumed)
     for f in model.files:
         f.close()
-    model.save(os.path.join(args.run_dir, "model.zip"), exclude=["files", "progress", "episode_log"])
+    model.save(buffer := io.BytesIO(), exclude=NOT_SAVED)
+    hjbppo.save_file(os.path.join(args.run_dir, "model.zip"), buffer.getvalue())
     result = hjbppo.write_eval(args.run_dir, evaluate(model, args.env_id, args.eval_episodes, args.seed), args.seed)
     print(f"{args.env_id} seed {args.seed}: {model.update_count} updates, return(50) "
           f"{np.mean(model.episode_log.recent):.2f}, deterministic eval {result['mean']:.2f} +- {result['std']:.2f}")

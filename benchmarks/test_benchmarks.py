@@ -64,29 +64,46 @@ def test_slurm_launcher_gives_the_local_launchers_results(local_results, tmp_pat
         assert run_files(str(tmp_path), "Reacher-v4", variant, 1) == run_files(local_results, "Reacher-v4", variant, 1)
 
 
-def test_killed_sweep_rerun_finishes_every_run_once(tmp_path):
-    argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--seeds", "1", "--lambda-tasks", "--total-timesteps", "16384",
-            "--checkpoint-every", "2", "--results", str(tmp_path), "--workers", "2"]
+def killed_then_rerun(tmp_path, variants, **extra):
+    """Start a sweep of `variants` on Reacher-v4 (8 updates, a checkpoint every 2), SIGKILL it and its runs once each
+    has logged 4 updates, rerun it; return its progress.csv paths and the config.json mtimes before the rerun."""
+    argv = ["--tasks", "Reacher-v4", "--variants", *variants, "--sb3-tasks", "Reacher-v4", "--seeds", "1",
+            "--lambda-tasks", "--total-timesteps", "17000", "--checkpoint-every", "2", "--results", str(tmp_path),
+            "--workers", str(len(variants))]
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "replicate.py"), *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
-    progress = [tmp_path / "Reacher-v4" / v / "seed1" / "progress.csv" for v in ("ppo", "hjbppo")]
+    progress = [tmp_path / "Reacher-v4" / v / "seed1" / "progress.csv" for v in variants]
     deadline = time.time() + 300
-    while time.time() < deadline and not any(p.exists() and len(p.read_text().splitlines()) > 4 for p in progress):
+    while time.time() < deadline and not all(p.exists() and len(p.read_text().splitlines()) > 4 for p in progress):
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its runs, at once, as a machine going away would
     proc.wait()
-    assert any(p.exists() and len(read_csv(p)) >= 4 for p in progress), "no run got past its second checkpoint"
+    assert all(p.exists() and len(read_csv(p)) >= 4 for p in progress), "a run did not get past its second checkpoint"
     assert not any((p.parent / "eval.json").exists() for p in progress), "the kill came too late to test anything"
+    written = [(p.parent / "config.json").stat().st_mtime_ns for p in progress]
     rerun = sweep(*argv, timeout=600)
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr
-    assert "2/2 jobs complete, 0 failed" in rerun.stdout
+    assert f"{len(variants)}/{len(variants)} jobs complete, 0 failed" in rerun.stdout
     for p in progress:
-        assert [int(r["update"]) for r in read_csv(p)] == list(range(1, 9))  # every update once
+        rows = read_csv(p)
+        assert [int(r["update"]) for r in rows] == list(range(1, 9))  # every update once: 17000 steps are 8 rollouts
+        assert [int(r["global_step"]) for r in rows] == [2048 * k for k in range(1, 9)]
         steps = [int(r["global_step"]) for r in read_csv(p.parent / "episodes.csv")]
         assert steps == sorted(set(steps)) and steps[-1] <= 16384  # no episode logged twice
         assert (p.parent / "eval.json").exists()
     again = sweep(*argv, timeout=120)  # a finished sweep is all skips
-    assert again.returncode == 0 and again.stdout.count(": skipped") == 2
+    assert again.returncode == 0 and again.stdout.count(": skipped") == len(variants)
+    return progress, written
+
+
+def test_killed_sweep_rerun_finishes_every_run_once(tmp_path):
+    killed_then_rerun(tmp_path, ("ppo", "hjbppo"))
+
+
+def test_killed_sb3_run_resumes_from_its_checkpoint(tmp_path):
+    (progress,), (written,) = killed_then_rerun(tmp_path, ("sb3-ppo",))
+    assert (progress.parent / "checkpoint.zip").exists()
+    assert (progress.parent / "config.json").stat().st_mtime_ns == written  # resumed: a run started over rewrites it
 
 
 def test_a_failing_run_is_reported_and_the_sweep_goes_on(tmp_path):
