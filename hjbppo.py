@@ -260,7 +260,7 @@ def update_networks(agent, optimizer, batch, perms, args):
 
 def mean_losses(losses):
     """{name: mean over the minibatches} of the loss parts. A float32 column mean depends on how many columns are
-    stacked with it; stacks of 2 or 3, as here, give the logs of earlier versions bit for bit."""
+    stacked with it; stacks of 2 or 3, as here, reproduce the committed study's logs bit for bit."""
     means, groups = {}, [("mse_u", "policy_loss")]
     groups.append(("mse_f", "mse_f_paper", "mse_f_consistent"))  # HJBPPO
     for keys in groups:
