@@ -194,7 +194,8 @@ def lambda_figure(task, study, sweep):
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for ax, metric in zip(axes, ("final", "auc")):
         for variant, (lam, m, lo, hi) in lambda_points(task, study, sweep, metric).items():
-            ax.errorbar(lam, m, yerr=[m - lo, hi - m], marker="o", capsize=3, color=STYLE[variant]["color"],
+            nudge = 0.94 if variant == "hjbppo" else 1.06  # side by side at the same lambda (log axis)
+            ax.errorbar(lam * nudge, m, yerr=[m - lo, hi - m], marker="o", capsize=3, color=STYLE[variant]["color"],
                         ls=STYLE[variant]["ls"], label=STYLE[variant]["label"])
         ppo = seed_scores(study.get((task, "ppo"), []), metric, LAMBDA_SEEDS)
         if len(ppo):
@@ -338,7 +339,8 @@ def across_tasks_section(s):
 
 def lambda_section(study, sweep, missing):
     out = ["", "## Lambda sensitivity", "",
-           f"Both forms at Table 2's lambda times 1/100, 1/10 and 10, seeds {LAMBDA_SEEDS[0]}-{LAMBDA_SEEDS[-1]}; "
+           f"Both forms at Table 2's lambda times {', '.join(f'{f:g}' for f in study_args([]).lambda_factors)}, seeds "
+           f"{LAMBDA_SEEDS[0]}-{LAMBDA_SEEDS[-1]}; "
            "Table 2's own lambda is the study's runs at the same seeds. Mean [95% CI] over seeds, and P(X > PPO) "
            "against PPO's runs at the same seeds, with the verdict rule above.", "",
            "| task | variant | lambda | seeds | final return | P(final > PPO) | area under curve | P(auc > PPO) |",
