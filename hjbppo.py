@@ -27,6 +27,8 @@ import torch
 from torch import nn
 
 warnings.filterwarnings("ignore", r".*is out of date", DeprecationWarning)  # one short note instead: check_args
+threading.excepthook = lambda a: None if issubclass(a.exc_type, OSError) else threading.__excepthook__(a)  # TensorBoard's
+# writer thread on a full disk: quiet, as its next write raises the error again in train, which reports it in one line
 
 PAPER_LAMBDA_HJB = {"Ant-v4": 0.1, "HalfCheetah-v4": 0.1, "Humanoid-v4": 1e-4, "HumanoidStandup-v4": 1.0,  # HJBPPO
                     "InvertedPendulum-v4": 1e-4, "InvertedDoublePendulum-v4": 1e-3, "Reacher-v4": 1.0,  # HJBPPO
@@ -272,8 +274,7 @@ def mean_losses(losses):
 def normalize_rewards(ro, run, gamma):  # --norm-reward, as SB3's VecNormalize: R / std of the discounted return
     returns = np.zeros_like(ro["rewards"])
     for t in range(len(returns)):
-        run["discounted"] = run["discounted"] * gamma + ro["rewards"][t]
-        returns[t] = run["discounted"]
+        returns[t] = run["discounted"] = run["discounted"] * gamma + ro["rewards"][t]
         run["discounted"][ro["terminations"][t] | ro["truncations"][t]] = 0.0
     run["ret_moments"] = update_running_moments(*run["ret_moments"], torch.from_numpy(returns).reshape(-1))
     return torch.from_numpy(ro["rewards"]) * torch.rsqrt(run["ret_moments"][1] + 1e-8)

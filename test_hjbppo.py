@@ -619,6 +619,15 @@ def test_a_full_disk_is_one_line_keeps_the_checkpoint_and_resumes_from_a_copy(tm
             (line,) = proc.stderr.strip().splitlines()
             assert f"cannot write {disk}/{out}/" in line and "config.json (No space left on device)" in line
             assert "no checkpoint yet" in line and not list((disk / out).rglob("*.tmp"))
+        subprocess.run(["umount", str(disk)], check=True)
+        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=40k", "tmpfs", str(disk)], check=True)
+        logs_only = ["--env-id", "Reacher-v4", "--num-steps", "256", "--total-timesteps", "25600", "--checkpoint-every",
+                     "0", "--run-dir", str(disk), "--run-name", "logs"]  # the CSVs and TensorBoard fill it
+        proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), *logs_only], capture_output=True,
+                              text=True, check=False)
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr  # TensorBoard's thread too
+        (line,) = proc.stderr.strip().splitlines()
+        assert line.startswith(f"hjbppo.py: error: cannot write the logs in {disk}/logs (No space left on device)")
     finally:
         subprocess.run(["umount", str(disk)], check=True)
     proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), "--resume", str(tmp_path / "copy")],
