@@ -346,23 +346,19 @@ def check_args(args):
         fail(f"the paper has no lambda_HJB for {args.env_id}; pass --lambda-hjb (0 for plain PPO)")  # HJBPPO
     args.lambda_hjb = PAPER_LAMBDA_HJB[task] if args.lambda_hjb is None else args.lambda_hjb  # HJBPPO
     args.critic_learning_rate = args.learning_rate if args.critic_learning_rate is None else args.critic_learning_rate
+    batch, top = args.num_steps * args.num_envs, 2**32 - 1 - args.total_timesteps - args.num_envs  # env seeds add both
     rules = [(n, getattr(args, n) > 0, "be positive") for n in (
         "num_envs", "num_steps", "update_epochs", "minibatch_size", "total_timesteps", "torch_threads", "learning_rate",
         "critic_learning_rate", "max_grad_norm", "eval_episodes")]
     rules += [(n, getattr(args, n) >= 0, "be >= 0") for n in ("checkpoint_every", "clip_coef", "vf_coef", "ent_coef")]
     rules += [("gamma", 0 < args.gamma <= 1, "lie in (0, 1]"), ("gae_lambda", 0 <= args.gae_lambda <= 1, "lie in [0, 1]")]
     rules += [("lambda_hjb", args.lambda_hjb >= 0, "be >= 0"), ("dt", args.dt is None or args.dt > 0, "be positive")]  # HJBPPO
+    rules += [("minibatch_size", args.minibatch_size <= batch, f"not exceed the rollout ({batch} steps)"),
+              ("total_timesteps", args.total_timesteps >= batch, f"be at least one rollout ({batch} steps)"),
+              ("seed", 0 <= args.seed <= top, f"lie in [0, {top}] (NumPy's seeds are 32-bit; env seeds add the step)")]
     for name, ok, rule in rules:
         if not ok:
             fail(f"--{name.replace('_', '-')} must {rule}, got {getattr(args, name)}")
-    top = 2**32 - 1 - args.total_timesteps - args.num_envs  # the envs are seeded with seed + step + env index
-    if not 0 <= args.seed <= top:
-        fail(f"--seed must lie in [0, {top}] (NumPy's seeds are 32-bit; env seeds add the step), got {args.seed}")
-    batch = args.num_steps * args.num_envs
-    if args.minibatch_size > batch:
-        fail(f"--minibatch-size {args.minibatch_size} exceeds the rollout of {batch} steps; lower it")
-    if args.total_timesteps < batch:
-        fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({batch}); raise it")
     if args.run_name is not None and not args.resume and os.path.exists(os.path.join(args.run_dir, args.run_name)):
         fail(f"{os.path.join(args.run_dir, args.run_name)} exists; pick another --run-name or --resume it")
     return args
@@ -477,16 +473,19 @@ def open_run(args, envs, agent, optimizer):  # directory, logs, counters, signal
         run["dir"] = make_run_dir(next(d for d in candidates if not os.path.exists(d)), "--run-dir")
     with write_errors_in_one_line(run):  # config.json and the logs' first writes
         open_logs(run, args, "hjbppo.py", resumed=bool(args.resume), wandb_id=ckpt.get("wandb_id"))
+    stop_on_signals(run)
+    run["boundary"] = boundary_state(run)  # an interrupt mid-rollout checkpoints this, dropping the partial rollout
+    return run
 
-    def handler(signum, frame):  # a first SIGINT/SIGTERM: finish this step, checkpoint, exit; a second: exit now
+
+def stop_on_signals(run):  # a first SIGINT/SIGTERM sets run["stop"]: finish the step, checkpoint, exit; a second: now
+    def handler(signum, frame):
         if run["stop"].is_set():
             raise SystemExit(128 + signum)
         run["signal"] = signum
         run["stop"].set()
         print(f"\n{signal.Signals(signum).name}: stopping after this step (again to quit now)", file=sys.stderr)
     run["previous_handlers"] = signal.signal(signal.SIGINT, handler), signal.signal(signal.SIGTERM, handler)
-    run["boundary"] = boundary_state(run)  # an interrupt mid-rollout checkpoints this, dropping the partial rollout
-    return run
 
 
 def make_run_dir(path, flag):

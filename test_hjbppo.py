@@ -447,7 +447,7 @@ BAD_INPUTS = [
     (["--lambda-hjb", "-1"], "--lambda-hjb must be >= 0"),
     (["--gamma", "0"], "--gamma must lie in (0, 1]"),
     (["--gamma", "1.5"], "--gamma must lie in (0, 1]"),
-    (["--num-steps", "32", "--minibatch-size", "64"], "exceeds the rollout"),
+    (["--num-steps", "32", "--minibatch-size", "64"], "--minibatch-size must not exceed the rollout (32 steps)"),
     (["--num-steps", "0"], "--num-steps must be positive"),
     (["--total-timesteps", "-5"], "--total-timesteps"),
     (["--dt", "0"], "--dt must be positive"),

@@ -326,14 +326,7 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
         batch_run["runs"].append(run)
         with write_errors_in_one_line(batch_run, ours):  # config.json and the logs' first writes
             hjbppo.open_logs(run, a, {"name": "benchmarks/batched.py", "seeds": ours.seeds}, resumed=ckpt is not None)
-
-    def handler(signum, frame):  # as hjbppo.py's: the first signal stops after this step, a second at once
-        if batch_run["stop"].is_set():
-            raise SystemExit(128 + signum)
-        batch_run["signal"] = signum
-        batch_run["stop"].set()
-        print(f"\n{signal.Signals(signum).name}: stopping after this step (again to quit now)", file=sys.stderr)
-    batch_run["previous_handlers"] = signal.signal(signal.SIGINT, handler), signal.signal(signal.SIGTERM, handler)
+    hjbppo.stop_on_signals(batch_run)  # the first signal stops after this step, a second at once
     batch_run["boundary"] = boundary_state(batch_run, generators)
     return batch_run
 
