@@ -26,9 +26,9 @@ import numpy as np
 import torch
 from torch import nn
 
-warnings.filterwarnings("ignore", r".*is out of date", DeprecationWarning)  # one short note instead: check_args
-threading.excepthook = lambda a: None if issubclass(a.exc_type, OSError) else threading.__excepthook__(a)  # TensorBoard's
-# writer thread on a full disk: quiet, as its next write raises the error again in train, which reports it in one line
+# Quiet: check_args notes v4's deprecation; a failed video write, or TensorBoard's in its thread, is one line from train
+warnings.filterwarnings("ignore", r".*(is out of date|Unable to save last video)")
+threading.excepthook = lambda a: None if issubclass(a.exc_type, OSError) else threading.__excepthook__(a)
 
 PAPER_LAMBDA_HJB = {"Ant-v4": 0.1, "HalfCheetah-v4": 0.1, "Humanoid-v4": 1e-4, "HumanoidStandup-v4": 1.0,  # HJBPPO
                     "InvertedPendulum-v4": 1e-4, "InvertedDoublePendulum-v4": 1e-3, "Reacher-v4": 1.0,  # HJBPPO
@@ -408,9 +408,8 @@ def step_envs(envs, actions):
     """Returns (obs to act on next, the real x_{t+1}, rewards, terminated, truncated, info). At an episode's end x_{t+1}
     is info["final_obs"], not the reset obs, which in GAE or eq. (6) would be a jump the dynamics never made."""
     obs, rewards, terminated, truncated, info = envs.step(actions)
-    ended = terminated | truncated
-    next_obs = obs.copy() if ended.any() else obs
-    for i in np.flatnonzero(ended):
+    next_obs = obs.copy() if (terminated | truncated).any() else obs
+    for i in np.flatnonzero(terminated | truncated):
         next_obs[i] = info["final_obs"][i]
     return obs, next_obs, rewards, terminated, truncated, info
 
@@ -421,11 +420,8 @@ def make_optimizer(agent, args):  # speed trick for Adam([actor at alpha_1, crit
                        (list(agent.critic.parameters()), args.critic_learning_rate)):
         flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in params]))  # Adam and clipping: 2 tensors, not 13
         flat.grad = torch.zeros_like(flat)
-        offset = 0
-        for p in params:
-            p.data = flat.data[offset:offset + p.numel()].view_as(p)
-            p.grad = flat.grad[offset:offset + p.numel()].view_as(p)
-            offset += p.numel()
+        for p, data, grad in zip(params, *(t.split([q.numel() for q in params]) for t in (flat.data, flat.grad))):
+            p.data, p.grad = data.view_as(p), grad.view_as(p)
         groups.append({"params": [flat], "lr": lr})
     return torch.optim.Adam(groups, eps=1e-5, fused=agent.obs_mean.device.type in ("cpu", "cuda"))
 
@@ -497,13 +493,8 @@ def make_run_dir(path, flag):
 
 
 def open_logs(run, args, engine, resumed, wandb_id=None):  # config.json, TensorBoard and the CSVs
-    for name, column in (("progress", "update"), ("episodes", "global_step")) if resumed else ():  # rows past it go
-        with open(path := os.path.join(run["dir"], name + ".csv"), newline="") as f:
-            rows = list(csv.reader(f))
-        keep = [rows[0]] + [r for r in rows[1:] if len(r) == len(rows[0])  # a row cut short by a full disk: gone
-                            and int(r[rows[0].index(column)]) <= run[column]]
-        csv.writer(text := io.StringIO()).writerows(keep)
-        save_file(path, text.getvalue().encode())
+    if resumed:
+        trim_logs(run["dir"], run["update"], run["global_step"])
     config = {"args": vars(args), "engine": engine, "env_version": args.env_id[-2:]}  # a resume may extend the run
     config.update(dt=args.dt, lambda_hjb=args.lambda_hjb)  # HJBPPO
     config["versions"] = {"python": sys.version.split()[0], **{n: importlib.metadata.version(n) for n in (
@@ -523,6 +514,15 @@ def open_logs(run, args, engine, resumed, wandb_id=None):  # config.json, Tensor
         if run[name + "_file"].tell() == 0:  # a new run (a resumed one appends)
             run[name].writerow(header)
     run["start_time"], run["start_step"] = time.time(), run["global_step"]
+
+
+def trim_logs(run_dir, update, global_step):  # on resume: rows past the checkpoint, or cut short by a full disk, go
+    for name, column, last in (("progress", "update", update), ("episodes", "global_step", global_step)):
+        with open(path := os.path.join(run_dir, name + ".csv"), newline="") as f:
+            rows = list(csv.reader(f))
+        keep = [rows[0]] + [r for r in rows[1:] if len(r) == len(rows[0]) and int(r[rows[0].index(column)]) <= last]
+        csv.writer(text := io.StringIO()).writerows(keep)
+        save_file(path, text.getvalue().encode())
 
 
 def boundary_state(run):  # all a checkpoint holds besides networks and optimizer (which change only in updates)
@@ -585,14 +585,16 @@ def log_update(run, args, batch, episodes, losses, new_logprobs, entropy, learni
 
 
 @contextlib.contextmanager
-def write_errors_in_one_line(run):  # a failed write: one line naming file and cause
+def write_errors_in_one_line(run, again=None):  # a failed write: one line naming file, cause and what to do
     try:
         yield
-    except OSError as e:
+    except OSError as e:  # moviepy's has no errno, but holds ffmpeg's log, which names the file and the cause
         close_files(run, after_error=True)
-        again = "resume with: " + shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run["dir"]])
-        again = again if os.path.exists(run["dir"] + "/checkpoint.pt") else "no checkpoint yet: start the run again"
-        fail(f"cannot write {e.filename or 'the logs in ' + run['dir']} ({e.strerror or e}); {again}", 1)
+        video, log = str(e).partition("while writing file ")[2].partition(":\n")[::2]
+        cause = e.strerror or next((os.strerror(n) for n in range(1, 256) if os.strerror(n) in log), str(e).split("\n")[0])
+        again = again or ("resume with: " + shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run["dir"]])
+                          if os.path.exists(run["dir"] + "/checkpoint.pt") else "no checkpoint yet: start the run again")
+        fail(f"cannot write {e.filename or video or 'the logs in ' + run['dir']} ({cause}); {again}", 1)
 
 
 def close_files(run, after_error=False):
@@ -619,8 +621,7 @@ def close_run(run, args, agent):  # model.pt and the evaluation; after a signal,
     result = write_eval(run["dir"], evaluate(agent, args.env_id, args.eval_episodes, args.seed, videos), args.seed)
     run["writer"].add_scalar("eval/mean_return", result["mean"], run["global_step"])
     if run["wandb"] and videos:
-        import wandb
-        run["wandb"].log({"videos/eval": [wandb.Video(os.path.join(videos, f)) for f in sorted(os.listdir(videos))]})
+        run["wandb"].log({"videos/eval": [__import__("wandb").Video(f"{videos}/{f}") for f in sorted(os.listdir(videos))]})
     close_files(run)
     return run["dir"]
 
@@ -634,8 +635,7 @@ def load_file(path, need):  # a checkpoint (need="checkpoint"), or a model or ch
     except Exception as e:  # any way a file can fail to load (missing, truncated, not a torch file) is one error
         fail(f"cannot read {file} ({type(e).__name__}); pass a run directory or its checkpoint.pt / model.pt")
     if not isinstance(data, dict) or data.get("format") != FORMAT or (need == "checkpoint" and "optimizer" not in data):
-        fail(f"{file} is not an hjbppo {need} file; pass a run directory or its checkpoint.pt"
-             + ("" if need == "checkpoint" else " / model.pt"))
+        fail(f"{file} is not an hjbppo {need} file; pass a run directory, or its {need}.pt")
     return {**data, "file": file}
 
 
@@ -665,7 +665,8 @@ def evaluate_saved(args):
     agent = Agent(space.observation_space.shape[0], space.action_space.shape[0], saved.norm_obs)
     agent.load_state_dict(data["agent"])
     videos = os.path.join(path, "videos") if args.capture_video else None
-    return write_eval(path, evaluate(agent, saved.env_id, args.eval_episodes, args.seed, videos), args.seed)
+    with write_errors_in_one_line({"dir": path}, again="free space, then run the same command again"):
+        return write_eval(path, evaluate(agent, saved.env_id, args.eval_episodes, args.seed, videos), args.seed)
 
 
 def write_eval(run_dir, returns, seed):

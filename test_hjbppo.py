@@ -7,6 +7,7 @@ import itertools
 import json
 import math
 import os
+import re
 import signal
 import struct
 import subprocess
@@ -634,6 +635,47 @@ def test_a_full_disk_is_one_line_keeps_the_checkpoint_and_resumes_from_a_copy(tm
                           capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stderr
     assert [int(r["update"]) for r in read_csv(tmp_path / "copy" / "progress.csv")] == list(range(1, 11))
+
+
+@AS_ROOT
+def test_a_disk_that_videos_fill_is_one_line_in_training_and_in_eval(tmp_path):
+    """30 MP4s of ~10 kB fill a real 350 kB tmpfs at the end of training, and again under --eval; then eval.json
+    cannot be written. Each is one line naming the file and ffmpeg's cause; a copy of the run resumes to the end."""
+    import shutil
+
+    disk = tmp_path / "small"
+    disk.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=350k", "tmpfs", str(disk)], check=True)
+    script, at = [sys.executable, os.path.join(HERE, "hjbppo.py")], re.escape(str(disk))
+    try:
+        proc = subprocess.run([*script, "--num-steps", "256", "--total-timesteps", "512", "--capture-video",
+                               "--eval-episodes", "30", "--run-dir", str(disk), "--run-name", "r"],
+                              capture_output=True, text=True, check=False)
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+        (line,) = proc.stderr.strip().splitlines()  # moviepy's page of ffmpeg output and RecordVideo's note: gone
+        assert re.fullmatch(rf"hjbppo\.py: error: cannot write {at}/r/videos/eval-episode-\d+\.mp4 \(No space left "
+                            rf"on device\); resume with: .* --resume {at}/r", line), line
+        shutil.copytree(disk / "r", tmp_path / "copy")
+        for extra in (["--capture-video"], []):  # an MP4, then (the disk full to the last byte) eval.json
+            if not extra:
+                with contextlib.suppress(OSError), open(disk / "fill", "wb") as f:
+                    while True:
+                        f.write(b"x" * 4096)
+            proc = subprocess.run([*script, "--eval", str(disk / "r"), "--eval-episodes", "30", *extra],
+                                  capture_output=True, text=True, check=False)
+            assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+            file = rf"{at}/r/videos/eval-episode-\d+\.mp4" if extra else rf"{at}/r/eval\.json"
+            assert re.fullmatch(rf"hjbppo\.py: error: cannot write {file} \(No space left on device\); free space, then "
+                                "run the same command again", proc.stderr.strip().splitlines()[-1]), proc.stderr
+        assert not (disk / "r" / "eval.json").exists()
+    finally:
+        subprocess.run(["umount", str(disk)], check=True)
+    shutil.rmtree(tmp_path / "copy" / "videos")
+    proc = subprocess.run([*script, "--resume", str(tmp_path / "copy")], capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert len(json.loads((tmp_path / "copy" / "eval.json").read_text())["returns"]) == 30
+    assert sorted(os.listdir(tmp_path / "copy" / "videos")) == sorted(f"eval-episode-{i}.mp4" for i in range(30))
+    assert [int(r["update"]) for r in read_csv(tmp_path / "copy" / "progress.csv")] == [1, 2]
 
 
 @AS_ROOT

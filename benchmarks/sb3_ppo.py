@@ -75,15 +75,6 @@ class LoggedPPO(PPO):
             hjbppo.save_file(os.path.join(self.run_dir, "checkpoint.zip"), buffer.getvalue())
 
 
-def trim(path, column, last):
-    """Keep the header and the complete rows whose `column` is at most `last` (those the checkpoint covers)."""
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    keep = [rows[0]] + [r for r in rows[1:] if len(r) == len(rows[0]) and float(r[rows[0].index(column)]) <= last]
-    csv.writer(text := io.StringIO()).writerows(keep)
-    hjbppo.save_file(path, text.getvalue().encode())
-
-
 def evaluate(model, env_id, episodes, seed):
     """The deterministic policy, episodes seeded as hjbppo.evaluate seeds them."""
     env = gym.make(env_id)
@@ -130,9 +121,7 @@ def train(args, steps, checkpoint, resumed):
         env = make_vec_env(args.env_id, n_envs=1, seed=args.seed)
         model = LoggedPPO.load(checkpoint, env=env, device="cpu")
         model.set_random_seed(args.seed + model.num_timesteps)  # fresh episodes, seeded as hjbppo.py's resume
-        for name, column, last in (("progress.csv", "update", model.update_count),
-                                   ("episodes.csv", "global_step", model.num_timesteps)):
-            trim(os.path.join(args.run_dir, name), column, last)
+        hjbppo.trim_logs(args.run_dir, model.update_count, model.num_timesteps)  # rows past the checkpoint go
         print(f"resuming {args.run_dir} at update {model.update_count}, step {model.num_timesteps}")
     else:
         hjbppo.make_run_dir(args.run_dir, "--run-dir")
