@@ -30,7 +30,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import hjbppo  # noqa: E402  (for write_eval and the column names, so the plots read both alike)
+import hjbppo  # noqa: E402  (its file plumbing, write_eval and column names: the plots read both alike)
 
 COLUMNS = ("update", "global_step", "episodic_return", "mse_u", "policy_loss", "entropy", "approx_kl", "clipfrac",
            "explained_variance", "learning_rate")
