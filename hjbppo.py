@@ -26,9 +26,9 @@ import numpy as np
 import torch
 from torch import nn
 
-# Quiet: check_args notes v4's deprecation; a failed video write, or TensorBoard's in its thread, is one line from train
+# Quiet: check_args notes v4's deprecation; a failed video write, or TensorBoard's (raised again in train), is one line
 warnings.filterwarnings("ignore", r".*(is out of date|Unable to save last video)")
-threading.excepthook = lambda a: None if issubclass(a.exc_type, OSError) else threading.__excepthook__(a)
+threading.excepthook = lambda a: type(a.thread).__name__ == "_AsyncWriterThread" or threading.__excepthook__(a)
 
 PAPER_LAMBDA_HJB = {"Ant-v4": 0.1, "HalfCheetah-v4": 0.1, "Humanoid-v4": 1e-4, "HumanoidStandup-v4": 1.0,  # HJBPPO
                     "InvertedPendulum-v4": 1e-4, "InvertedDoublePendulum-v4": 1e-3, "Reacher-v4": 1.0,  # HJBPPO

@@ -583,6 +583,15 @@ def test_second_signal_exits_at_once_and_keeps_the_previous_checkpoint(tmp_path)
     assert ckpt["update"] == 1 and ckpt["global_step"] == 1024
 
 
+def test_only_tensorboards_thread_is_quieted_another_threads_error_still_prints(tmp_path):
+    """The hook that keeps a full disk to one line (TensorBoard raises its thread's error again in train) must not
+    hide an error in any other thread."""
+    code = "import threading, hjbppo; t = threading.Thread(target=open, args=(%r, 'w')); t.start(); t.join()"
+    proc = subprocess.run([sys.executable, "-c", code % str(tmp_path / "missing" / "f")], capture_output=True,
+                          text=True, cwd=HERE, check=False)
+    assert "Traceback" in proc.stderr and "FileNotFoundError" in proc.stderr, proc.stderr
+
+
 AS_ROOT = pytest.mark.skipif(os.geteuid() != 0, reason="mounting a tmpfs and mkdir under /proc need root")
 
 
