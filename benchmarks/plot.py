@@ -102,7 +102,8 @@ def scores(run):
     ep, curve = run["episodes"], run["progress"]["episodic_return"]
     last = ep["global_step"] > run["progress"]["global_step"][-1] - LAST_STEPS
     return {"final": float(np.mean(ep["episodic_return"][last])), "auc": float(np.nanmean(curve)),
-            "init": float(curve[0]), "eval": run["eval"], "seed": run["seed"], **stability(run)}
+            "init": float(curve[0]), "eval": run["eval"], "seed": run["seed"], **stability(run),
+            "kl": float(np.nanmedian(run["progress"]["approx_kl"]))}
 
 
 def stability(run):
@@ -266,7 +267,7 @@ def table(runs, missing):
             n = min(len(s[task, x]), len(s[task, y]))
             word = verdict(lo, hi, n, anchor=y == "sb3-ppo", equivalence=claim == "equal performance")
             out.append(f"| {task} | {claim} | {metric} | {x} > {y} | {p:.2f} [{lo:.2f}, {hi:.2f}] | {word} |")
-    out += stability_section(s) + across_tasks_section(s)
+    out += stability_section(s) + policy_step_section(s) + across_tasks_section(s)
     return out + missing_line("runs", missing)
 
 
@@ -292,6 +293,28 @@ def stability_section(s):
                 cells.append(f"{-a.mean():.3g} / {-b.mean():.3g} | {p:.2f} [{lo:.2f}, {hi:.2f}] | "
                              f"{verdict(lo, hi, n)}")
             out.append(f"| {task} | {x} vs ppo | " + " | ".join(cells) + " |")
+    return out
+
+
+def policy_step_section(s):
+    """How far each update moves the policy: per run the median over its updates of approx_kl."""
+    out = ["", "## How far an update moves the policy", "",
+           "Per run, the median over its updates of approx_kl (the KL divergence from the rollout's policy after the "
+           "update epochs); mean over seeds [95% CI]. The one joint gradient clip shrinks the actor's gradient with "
+           "the critic's, which the HJB term makes large; far below Adam's eps (1e-5) the actor's step shrinks with it "
+           "(`benchmarks/actor_share.py`, results/README.md).", "",
+           "| task | lambda | ppo | hjbppo | hjbppo-consistent |", "|---|---|---|---|---|"]
+    for task in TASKS:
+        if not any((task, v) in s for v in VARIANTS[:3]):
+            continue
+        cells = []
+        for v in VARIANTS[:3]:
+            if (task, v) not in s:
+                cells.append("")
+                continue
+            m, ci = bootstrap(np.array([[g["kl"]] for g in s[task, v]]), lambda x: np.array([np.mean(x)]))
+            cells.append(f"{m[0]:.2g} [{ci[0][0]:.2g}, {ci[1][0]:.2g}]")
+        out.append(f"| {task} | {PAPER_LAMBDA_HJB[task]:g} | " + " | ".join(cells) + " |")
     return out
 
 

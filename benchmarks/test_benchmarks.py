@@ -14,6 +14,7 @@ import pytest
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
+import actor_share  # noqa: E402
 import plot  # noqa: E402
 import reacher_dip  # noqa: E402
 
@@ -193,7 +194,8 @@ def synthetic_run(steps, returns, last_step, seed=1):
     """A run as plot.load returns it, from hand-made episode ends and returns (progress: one row at the end)."""
     return {"seed": seed, "eval": 0.0, "episodes": {"global_step": np.asarray(steps, float),
                                                     "episodic_return": np.asarray(returns, float)},
-            "progress": {"global_step": np.array([last_step], float), "episodic_return": np.array([returns[0]], float)}}
+            "progress": {"global_step": np.array([last_step], float), "episodic_return": np.array([returns[0]], float),
+                         "approx_kl": np.array([0.01])}}
 
 
 def test_final_return_counts_only_the_episodes_of_the_last_100k_steps():
@@ -212,6 +214,17 @@ def test_stability_metrics_by_a_slow_loop():
     falls = [max(means[:j + 1]) - means[j] for j in range(len(means))]
     assert got["spread"] == pytest.approx(np.mean(spreads)) and got["drawdown"] == pytest.approx(max(falls))
     assert plot.drawdown(np.array([1.0, 3.0, 2.0, 5.0, 1.5, 4.0])) == 3.5  # 5 down to 1.5
+
+
+def test_policy_step_is_each_runs_median_approx_kl_averaged_over_seeds():
+    steps = np.arange(1000, 100_001, 1000)
+    runs = []
+    for seed, kl in ((1, [0.02, 0.5, 0.01, 0.03]), (2, [0.0, 0.0, 0.04, 0.0])):  # medians 0.025 and 0
+        run = synthetic_run(steps, steps / 1000, last_step=100_000, seed=seed)
+        runs.append(plot.scores({**run, "progress": {**run["progress"], "approx_kl": np.array(kl)}}))
+    assert [r["kl"] for r in runs] == [pytest.approx(0.025), 0.0]
+    (row,) = [line for line in plot.policy_step_section({("Reacher-v4", "hjbppo"): runs}) if "Reacher" in line]
+    assert row.startswith("| Reacher-v4 | 1 |  | 0.013 [") and row.endswith(" |  |")  # mean 0.0125; no ppo runs
 
 
 def test_across_task_probability_is_the_mean_of_the_per_task_ones():
@@ -251,3 +264,20 @@ def test_lambda_runs_go_to_their_own_cells_and_into_the_summary(tmp_path):
     summary = (tmp_path / "summary.md").read_text()
     assert "| Reacher-v4 | hjbppo | 0.1 | 1 |" in summary and "| Reacher-v4 | hjbppo-consistent | 0.1 | 1 |" in summary
     assert "Reacher-v4/hjbppo/lambda0.01 seeds 1 2 3 4 5" in summary  # planned by default, not run here
+
+
+def test_actor_share_is_what_the_joint_clip_leaves_the_actor():
+    """The HJB term reaches only the critic, so the actor's gradient is the same in all three variants; the reported
+    clipped actor RMS is what torch's clip_grad_norm_ over all parameters (update_networks' rule) leaves."""
+    import torch
+
+    actor_grads, results = [], []
+    for variant in actor_share.VARIANTS:
+        agent, args = actor_share.first_minibatch_gradients("InvertedPendulum-v4", variant, seed=3)
+        results.append(actor_share.actor_share(agent, args.max_grad_norm))
+        actor = lambda: torch.cat([p.grad.reshape(-1) for n, p in agent.named_parameters() if "critic" not in n])
+        actor_grads.append(actor().clone())
+        torch.nn.utils.clip_grad_norm_(list(agent.parameters()), args.max_grad_norm)  # in place, as in training
+        assert results[-1]["clipped_actor_rms"] == pytest.approx(actor().pow(2).mean().sqrt().item(), rel=1e-5)
+    assert torch.equal(actor_grads[0], actor_grads[1]) and torch.equal(actor_grads[0], actor_grads[2])
+    assert results[0]["grad_critic"] != results[1]["grad_critic"] != results[2]["grad_critic"]
