@@ -288,9 +288,9 @@ def stability_section(s):
             n = min(len(s[task, x]), len(s[task, "ppo"]))
             cells = []
             for metric in ("spread", "drawdown"):
-                a, b = (np.array([[-g[metric]] for g in s[task, v]]) for v in (x, "ppo"))
-                p, (lo, hi) = poi(a, b)
-                cells.append(f"{-a.mean():.3g} / {-b.mean():.3g} | {p:.2f} [{lo:.2f}, {hi:.2f}] | "
+                a, b = (np.array([[g[metric]] for g in s[task, v]]) for v in (x, "ppo"))
+                p, (lo, hi) = poi(-a, -b)  # more stable: the smaller value
+                cells.append(f"{a.mean():.3g} / {b.mean():.3g} | {p:.2f} [{lo:.2f}, {hi:.2f}] | "
                              f"{verdict(lo, hi, n)}")
             out.append(f"| {task} | {x} vs ppo | " + " | ".join(cells) + " |")
     return out
@@ -425,8 +425,10 @@ def main(argv=None):
     with open(os.path.join(args.results, "summary.md"), "w") as f:
         f.write(summary)
     print(summary)
-    print(f"figures in {figures}; {sum(map(len, runs.values()))} finished study runs, {len(missing)} unfinished; "
-          f"{sum(map(len, sweep.values()))} finished lambda runs, {len(sweep_missing)} unfinished")
+    done = [sum(len(v) for k, v in runs.items() if (k[1] == "sb3-ppo") == anchor) for anchor in (False, True)]
+    left = [sum((m[1] == "sb3-ppo") == anchor for m in missing) for anchor in (False, True)]
+    print(f"figures in {figures}; finished (unfinished) runs: study {done[0]} ({left[0]}), SB3 anchor {done[1]} "
+          f"({left[1]}), lambda {sum(map(len, sweep.values()))} ({len(sweep_missing)})")
 
 
 if __name__ == "__main__":
