@@ -17,13 +17,22 @@ writing results/<task>/<variant>/seed<k>/. Running the same command again contin
 and skipped, a batch or run with a checkpoint resumes (every --checkpoint-every updates, 10 by default), anything
 else starts over. An sb3-ppo run is one seed per job and resumes the same way (benchmarks/sb3_ppo.py).
 A failed job is reported with its last line and the sweep goes on; the exit status is 1 if any job failed.
+Stopping here: the first SIGINT (Ctrl-C), SIGTERM or SIGHUP reaches each running job once, through the sweep (the jobs
+run in sessions of their own); they checkpoint and exit, no job starts after it, and the same command continues. A
+second signal stops them at once, from their last checkpoints. Each job's output is appended to
+results/.jobs/<cell>/seeds<k-...>.log. A run is trained by one process at a time: a job locks its runs there, and its
+process inherits the locks, so a run that outlives a killed sweep finishes, and a rerun meanwhile reports it busy.
 """
 import argparse
 import concurrent.futures
+import contextlib
+import fcntl
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -115,39 +124,99 @@ def run_dir_of(results, task, variant, seed, lam=None):
     return os.path.join(results, *cell, f"seed{seed}")
 
 
-def run_one(task, variant, seeds, lam, total_timesteps, results, checkpoint_every=10, engine="batched"):
-    """Finish one job (skip, resume or start it); return (status, seconds, last line). Runs on a worker or a node."""
+def run_one(task, variant, seeds, lam, total_timesteps, results, checkpoint_every=10, engine="batched", stop=None):
+    """Finish one job (skip, resume or start it); return (status, seconds, last line). Runs on a worker or a node.
+    stop: the local launcher's STOP, which passes its signals on (so its jobs get sessions of their own); None on a
+    SLURM node, where SLURM signals the job's processes itself."""
+    own_session, stop = stop is not None, stop or stop_state()
     if all(finished(results, task, variant, s, lam) for s in seeds):
         return "skipped", 0.0, "already finished"
+    with claimed(results, task, variant, seeds, lam) as locks:
+        if locks is None:
+            return "busy", 0.0, "another process trains it (a run left by a killed sweep?); rerun once it has ended"
+        if all(finished(results, task, variant, s, lam) for s in seeds):  # it ended since the check above
+            return "skipped", 0.0, "already finished"
+        cmd = command(task, variant, seeds, lam, total_timesteps, results, checkpoint_every, engine)
+        t0 = time.time()
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+        log_path = job_path(results, task, variant, seeds, lam, ".log")
+        with open(log_path, "a") as log, stop["lock"]:  # a signal between the check and the start would miss it
+            if stop["signal"]:
+                return "not started", 0.0, "the sweep is stopping"
+            start = log.tell()
+            proc = subprocess.Popen([sys.executable, *cmd], stdout=log, stderr=subprocess.STDOUT, env=env,
+                                    pass_fds=[f.fileno() for f in locks], start_new_session=own_session)
+            stop["jobs"].add(proc)
+        proc.wait()
+        with stop["lock"]:
+            stop["jobs"].discard(proc)
+    with open(log_path) as log:
+        log.seek(start)
+        lines = log.read().strip().splitlines() or ["(no output)"]
+    if proc.returncode == 0 and all(finished(results, task, variant, s, lam) for s in seeds):
+        return "done", time.time() - t0, lines[-1]
+    if stop["signal"] and proc.returncode in (128 + signal.SIGINT, 128 + signal.SIGTERM):
+        return "stopped", time.time() - t0, lines[-1]
+    return f"failed (exit {proc.returncode})", time.time() - t0, lines[-1]
+
+
+def stop_state():
+    """The first signal's number, the running jobs' processes, and the lock that keeps a job from starting unseen."""
+    return {"signal": None, "jobs": set(), "lock": threading.RLock()}
+
+
+STOP = stop_state()  # the local launcher's
+
+
+@contextlib.contextmanager
+def claimed(results, task, variant, seeds, lam):
+    """Exclusive locks on the job's runs (None where another process holds one). Their open files pass to the job's
+    process, so a lock lasts as long as the run's process does, even where the sweep is killed."""
+    with contextlib.ExitStack() as stack:
+        locks = []
+        for seed in seeds:
+            locks.append(stack.enter_context(open(job_path(results, task, variant, [seed], lam, ".lock"), "a")))
+            try:
+                fcntl.flock(locks[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                locks = None
+                break
+        yield locks
+
+
+def job_path(results, task, variant, seeds, lam, suffix):
+    """results/.jobs/<cell>/seeds<k-...>.<suffix>: a job's log (its process's output, appended) or a run's lock."""
+    cell = os.path.relpath(os.path.dirname(run_dir_of(results, task, variant, seeds[0], lam)), results)
+    path = os.path.join(results, ".jobs", cell, f"seeds{'-'.join(map(str, seeds))}{suffix}")
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    return path
+
+
+def command(task, variant, seeds, lam, total_timesteps, results, checkpoint_every, engine):
+    """The job's command line; a run killed before its first checkpoint is deleted here, to start over."""
     run_dir = run_dir_of(results, task, variant, seeds[0], lam)
     flags = VARIANT_FLAGS.get(variant, []) + ([] if lam is None else ["--lambda-hjb", f"{lam:g}"])
     if variant != "sb3-ppo" and engine == "batched":
         cell = os.path.dirname(run_dir)
-        if not os.path.exists(batched_checkpoint(cell, seeds)):  # killed before its first checkpoint: over again
+        if not os.path.exists(batched_checkpoint(cell, seeds)):
             for s in seeds:
                 shutil.rmtree(run_dir_of(results, task, variant, s, lam), ignore_errors=True)
-        cmd = [os.path.join(HERE, "batched.py"), "--seeds", *map(str, seeds), "--run-dir", cell, "--env-id", task,
-               *flags, "--total-timesteps", str(total_timesteps), "--torch-threads", "1",
-               "--checkpoint-every", str(checkpoint_every)]
-    elif variant == "sb3-ppo":
-        if not os.path.exists(os.path.join(run_dir, "checkpoint.zip")):  # killed before its first checkpoint
+        return [os.path.join(HERE, "batched.py"), "--seeds", *map(str, seeds), "--run-dir", cell, "--env-id", task,
+                *flags, "--total-timesteps", str(total_timesteps), "--torch-threads", "1",
+                "--checkpoint-every", str(checkpoint_every)]
+    if variant == "sb3-ppo":
+        if not os.path.exists(os.path.join(run_dir, "checkpoint.zip")):
             shutil.rmtree(run_dir, ignore_errors=True)
-        cmd = [os.path.join(HERE, "sb3_ppo.py"), "--env-id", task, "--seed", str(seeds[0]),
-               "--total-timesteps", str(total_timesteps), "--run-dir", run_dir, "--checkpoint-every",
-               str(checkpoint_every)]
-    elif os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
-        cmd = [os.path.join(ROOT, "hjbppo.py"), "--resume", run_dir, "--total-timesteps", str(total_timesteps)]
-    else:
-        shutil.rmtree(run_dir, ignore_errors=True)  # a run killed before its first checkpoint starts over
-        cmd = [os.path.join(ROOT, "hjbppo.py"), "--env-id", task, *flags, "--seed", str(seeds[0]),
-               "--total-timesteps", str(total_timesteps), "--run-dir", os.path.dirname(run_dir),
-               "--run-name", os.path.basename(run_dir), "--torch-threads", "1", "--checkpoint-every", str(checkpoint_every)]
-    t0 = time.time()
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
-    proc = subprocess.run([sys.executable, *cmd], capture_output=True, text=True, env=env, check=False)
-    lines = (proc.stdout + proc.stderr).strip().splitlines() or ["(no output)"]
-    ok = proc.returncode == 0 and all(finished(results, task, variant, s, lam) for s in seeds)
-    return ("done" if ok else f"failed (exit {proc.returncode})"), time.time() - t0, lines[-1]
+        return [os.path.join(HERE, "sb3_ppo.py"), "--env-id", task, "--seed", str(seeds[0]),
+                "--total-timesteps", str(total_timesteps), "--run-dir", run_dir, "--checkpoint-every",
+                str(checkpoint_every)]
+    if os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
+        return [os.path.join(ROOT, "hjbppo.py"), "--resume", run_dir, "--total-timesteps", str(total_timesteps)]
+    shutil.rmtree(run_dir, ignore_errors=True)
+    return [os.path.join(ROOT, "hjbppo.py"), "--env-id", task, *flags, "--seed", str(seeds[0]),
+            "--total-timesteps", str(total_timesteps), "--run-dir", os.path.dirname(run_dir),
+            "--run-name", os.path.basename(run_dir), "--torch-threads", "1", "--checkpoint-every",
+            str(checkpoint_every)]
 
 
 def batched_checkpoint(cell, seeds):
@@ -163,27 +232,47 @@ def job_name(task, variant, seeds, lam=None):
 
 
 def report(results_iter, total):
-    """A line per finished run: runs done / total, failures, estimated time left. Returns the failures."""
-    failures, durations, done, start = [], [], 0, time.time()
+    """A line per finished run: runs done / total, failures, estimated time left. Returns the jobs not done."""
+    unfinished, durations, done, start = [], [], 0, time.time()
     for job, (status, seconds, last) in results_iter:
         done += 1
-        if status.startswith("failed"):
-            failures.append(f"{job_name(*job)}: {status}: {last}")
+        if status == "not started":  # the sweep is stopping: one line for them all, at the end
+            unfinished.append((job, status, last))
+            continue
+        if status not in ("done", "skipped"):
+            unfinished.append((job, status, last))
         if status != "skipped":
             durations.append(seconds)
         rate = durations and (time.time() - start) / len(durations)  # wall seconds per run, all workers together
         left = f"{(total - done) * rate / 3600:.1f} h left" if durations else "time left unknown"
-        print(f"[{done}/{total}] {job_name(*job)}: {status} in {seconds / 60:.1f} min | "
-              f"failures {len(failures)} | {left}" + (f"\n    {last}" if status.startswith("failed") else ""),
-              flush=True)
-    return failures
+        failures = sum(s.startswith("failed") for _, s, _ in unfinished)
+        print(f"[{done}/{total}] {job_name(*job)}: {status} in {seconds / 60:.1f} min | failures {failures} | {left}"
+              + (f"\n    {last}" if status.startswith("failed") or status == "busy" else ""), flush=True)
+    return unfinished
 
 
 def run_local(runs, args):
+    stop_on_signals()
     with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:  # threads: each run is a subprocess
-        futures = {pool.submit(run_one, *run, args.total_timesteps, args.results, args.checkpoint_every, args.engine):
-                   run for run in runs}
+        futures = {pool.submit(run_one, *run, args.total_timesteps, args.results, args.checkpoint_every, args.engine,
+                               STOP): run for run in runs}
         return report(((futures[f], f.result()) for f in concurrent.futures.as_completed(futures)), len(runs))
+
+
+def stop_on_signals():
+    """The first SIGINT/SIGTERM/SIGHUP goes on to the running jobs, which checkpoint and exit, and no job starts after
+    it; a second goes on too, and they exit at once. The jobs' own sessions keep a terminal's Ctrl-C from them."""
+    def handler(signum, frame):
+        with STOP["lock"]:
+            again, STOP["signal"] = STOP["signal"] is not None, STOP["signal"] or signum
+            for proc in STOP["jobs"]:
+                proc.send_signal(signal.SIGINT if signum == signal.SIGINT else signal.SIGTERM)
+        print(f"\n{signal.Signals(signum).name}: " + ("the running jobs stop now, from their last checkpoints" if again
+              else "the running jobs checkpoint and stop; no job starts after them (again to stop them now)"),
+              file=sys.stderr, flush=True)
+    for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(signum) is not signal.SIG_IGN:  # under nohup, SIGHUP stays ignored
+            signal.signal(signum, handler)
 
 
 def run_slurm(runs, args):
@@ -219,15 +308,23 @@ def main(argv=None):
     print(f"{len(runs)} jobs ({sum(len(r[2]) for r in runs)} runs) of {args.total_timesteps} steps into "
           f"{args.results} ({args.launcher}, engine {args.engine})", flush=True)
     try:
-        failures = (run_local if args.launcher == "local" else run_slurm)(runs, args)
+        unfinished = (run_local if args.launcher == "local" else run_slurm)(runs, args)
     except OSError as e:  # the sweep's own files (a run's are its own process's): submitit's, the results tree
         print(f"replicate.py: error: cannot write {e.filename or args.results} ({e.strerror or e}); once that is "
               "fixed, the same command continues", file=sys.stderr)
         return 1
-    print(f"finished: {len(runs) - len(failures)}/{len(runs)} jobs complete, {len(failures)} failed")
-    for line in failures:
-        print("  " + line)
-    return 1 if failures else 0
+    failed = [u for u in unfinished if u[1].startswith("failed")]
+    busy = [u for u in unfinished if u[1] == "busy"]
+    if STOP["signal"]:
+        print(f"stopped by {signal.Signals(STOP['signal']).name}: {len(runs) - len(unfinished)}/{len(runs)} jobs "
+              f"complete, {sum(u[1] == 'stopped' for u in unfinished)} checkpointed, {len(failed)} failed; the same "
+              "command continues")
+        return 128 + STOP["signal"]
+    print(f"finished: {len(runs) - len(unfinished)}/{len(runs)} jobs complete, {len(failed)} failed"
+          + (f", {len(busy)} busy in another process (rerun once it has ended)" if busy else ""))
+    for job, status, last in failed + busy:
+        print(f"  {job_name(*job)}: {status}: {last}")
+    return 1 if unfinished else 0
 
 
 if __name__ == "__main__":

@@ -11,7 +11,8 @@ SB3's Monitor), model.zip and eval.json (the deterministic policy over 10 episod
 Every --checkpoint-every updates it writes checkpoint.zip (SB3's own save: networks, Adam, step count, plus the
 update count and the last 50 returns). The same command on a run directory with a checkpoint resumes it, as
 `hjbppo.py --resume` does: the log rows after the checkpoint are dropped and redone, and the envs start fresh
-episodes, reset with seed + steps (SB3 does not save its envs).
+episodes, reset with seed + steps (SB3 does not save its envs). A first SIGINT/SIGTERM finishes the update under
+way, checkpoints it and exits (128 + the signal), as hjbppo.py does; a second exits at once, the last checkpoint intact.
 """
 import argparse
 import csv
@@ -19,6 +20,7 @@ import importlib.metadata
 import io
 import json
 import os
+import signal
 import sys
 from collections import deque
 
@@ -52,6 +54,17 @@ class EpisodeLog(BaseCallback):
 
 
 NOT_SAVED = ["files", "progress", "episode_log", "checkpoint_every", "run_dir"]  # open files and per-process settings
+STOP = {}  # the first signal's number
+
+
+def stop_on_signals():
+    def handler(signum, frame):
+        if STOP:
+            raise SystemExit(128 + signum)
+        STOP["signal"] = signum
+        print(f"\n{signal.Signals(signum).name}: stopping after this update (again to quit now)", file=sys.stderr)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, handler)
 
 
 class LoggedPPO(PPO):
@@ -68,11 +81,15 @@ class LoggedPPO(PPO):
                                 v["train/learning_rate"]))
         for f in self.files:
             f.flush()
-        if self.checkpoint_every and self.update_count % self.checkpoint_every == 0:
+        if STOP or (self.checkpoint_every and self.update_count % self.checkpoint_every == 0):
             # the rollout buffer is spent: this is an update boundary, as hjbppo's checkpoints are
             self.recent_returns = list(recent)
             self.save(buffer := io.BytesIO(), exclude=NOT_SAVED)
             hjbppo.save_file(os.path.join(self.run_dir, "checkpoint.zip"), buffer.getvalue())
+        if STOP:
+            print(f"interrupted at update {self.update_count}; checkpoint in {self.run_dir}/checkpoint.zip; the same "
+                  "command resumes", file=sys.stderr)
+            raise SystemExit(128 + STOP["signal"])
 
 
 def evaluate(model, env_id, episodes, seed):
@@ -105,6 +122,7 @@ def main(argv=None):
     steps = args.total_timesteps // 2048 * 2048  # whole rollouts, as hjbppo.py trains
     checkpoint = os.path.join(args.run_dir, "checkpoint.zip")
     resumed = os.path.exists(checkpoint)
+    stop_on_signals()
     try:
         train(args, steps, checkpoint, resumed)
     except OSError as e:  # a full disk: one line; the last checkpoint is whole, the same command resumes

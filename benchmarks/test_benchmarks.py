@@ -1,4 +1,5 @@
 """Tests of the sweep (local and a real SLURM), its restart after a kill, and the study's statistics."""
+import contextlib
 import csv
 import itertools
 import json
@@ -65,6 +66,21 @@ def test_slurm_launcher_gives_the_local_launchers_results(local_results, tmp_pat
         assert run_files(str(tmp_path), "Reacher-v4", variant, 1) == run_files(local_results, "Reacher-v4", variant, 1)
 
 
+def kill_tree(pid):
+    """SIGKILL a process and all its descendants (the sweep's jobs run in sessions of their own, out of its group)."""
+    os.kill(pid, signal.SIGSTOP)  # it starts nothing while its tree is read
+    parents = {}
+    for stat in os.listdir("/proc"):
+        with contextlib.suppress(OSError, ValueError):
+            with open(f"/proc/{stat}/stat") as f:
+                parents[int(stat)] = int(f.read().rsplit(")", 1)[1].split()[1])
+    tree = [pid]
+    for p in tree:
+        tree += [kid for kid, parent in parents.items() if parent == p]
+    for p in tree:
+        os.kill(p, signal.SIGKILL)
+
+
 def killed_then_rerun(tmp_path, variants, **extra):
     """Start a sweep of `variants` on Reacher-v4 (8 updates, a checkpoint every 2), SIGKILL it and its runs once each
     has logged 4 updates, rerun it; return its progress.csv paths and the config.json mtimes before the rerun."""
@@ -77,7 +93,7 @@ def killed_then_rerun(tmp_path, variants, **extra):
     deadline = time.time() + 300
     while time.time() < deadline and not all(p.exists() and len(p.read_text().splitlines()) > 4 for p in progress):
         time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its runs, at once, as a machine going away would
+    kill_tree(proc.pid)  # the sweep and its runs, at once, as a machine going away would
     proc.wait()
     assert all(p.exists() and len(read_csv(p)) >= 4 for p in progress), "a run did not get past its second checkpoint"
     assert not any((p.parent / "eval.json").exists() for p in progress), "the kill came too late to test anything"
@@ -105,6 +121,71 @@ def test_killed_sb3_run_resumes_from_its_checkpoint(tmp_path):
     (progress,), (written,) = killed_then_rerun(tmp_path, ("sb3-ppo",))
     assert (progress.parent / "checkpoint.zip").exists()
     assert (progress.parent / "config.json").stat().st_mtime_ns == written  # resumed: a run started over rewrites it
+
+
+def test_ctrl_c_checkpoints_the_running_job_and_starts_no_other(tmp_path):
+    argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--sb3-tasks", "--seeds", "1", "--lambda-tasks",
+            "--total-timesteps", "17000", "--checkpoint-every", "100", "--results", str(tmp_path), "--workers", "1"]
+    proc = subprocess.Popen([sys.executable, os.path.join(HERE, "replicate.py"), *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)  # as a terminal's foreground job
+    progress = tmp_path / "Reacher-v4" / "ppo" / "seed1" / "progress.csv"
+    deadline = time.time() + 300
+    while time.time() < deadline and not (progress.exists() and len(progress.read_text().splitlines()) > 3):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C: the terminal signals its whole foreground process group
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out + err
+    assert "stopped by SIGINT: 0/2 jobs complete, 1 checkpointed, 0 failed" in out
+    assert not (tmp_path / "Reacher-v4" / "hjbppo").exists()  # no job started after the signal
+    log = (tmp_path / ".jobs" / "Reacher-v4" / "ppo" / "seeds1.log").read_text()
+    assert log.count("SIGINT: stopping after this step") == 1  # the signal reached the run once, not twice
+    logged = len(read_csv(progress))  # no periodic checkpoint at --checkpoint-every 100: this one is the stop's
+    assert f"interrupted at update {logged}/8" in log and logged < 8
+    rerun = sweep(*argv, timeout=300)
+    assert rerun.returncode == 0 and "2/2 jobs complete, 0 failed" in rerun.stdout, rerun.stdout + rerun.stderr
+    assert [int(r["update"]) for r in read_csv(progress)] == list(range(1, 9))
+
+
+def test_sb3_run_checkpoints_the_update_it_is_in_on_sigint(tmp_path):
+    run = tmp_path / "run"
+    argv = [sys.executable, os.path.join(HERE, "sb3_ppo.py"), "--env-id", "Reacher-v4", "--total-timesteps", "17000",
+            "--checkpoint-every", "100", "--run-dir", str(run)]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not ((run / "progress.csv").exists() and
+                                          len((run / "progress.csv").read_text().splitlines()) > 3):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out + err
+    logged = len(read_csv(run / "progress.csv"))  # the update under way finishes, then the checkpoint: no periodic one
+    assert f"interrupted at update {logged};" in err and 3 <= logged < 8 and (run / "checkpoint.zip").exists()
+    resumed = subprocess.run(argv, capture_output=True, text=True, timeout=300, check=False)
+    assert resumed.returncode == 0 and f"resuming {run} at update {logged}" in resumed.stdout, resumed.stderr
+    assert [int(r["update"]) for r in read_csv(run / "progress.csv")] == list(range(1, 9))
+
+
+def test_a_run_that_outlives_a_killed_sweep_finishes_and_is_not_trained_twice(tmp_path):
+    argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "--sb3-tasks", "--seeds", "1", "--lambda-tasks",
+            "--total-timesteps", "61440", "--checkpoint-every", "2", "--results", str(tmp_path), "--workers", "1"]
+    proc = subprocess.Popen([sys.executable, os.path.join(HERE, "replicate.py"), *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    run = tmp_path / "Reacher-v4" / "ppo" / "seed1"
+    deadline = time.time() + 300
+    while time.time() < deadline and not ((run / "progress.csv").exists() and
+                                          len((run / "progress.csv").read_text().splitlines()) > 3):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)  # the sweep alone; its run trains on
+    proc.wait()
+    rerun = sweep(*argv, timeout=120)
+    assert not (run / "eval.json").exists(), "the run ended before the rerun could find it busy"
+    assert rerun.returncode == 1 and "0/1 jobs complete, 0 failed, 1 busy in another process" in rerun.stdout
+    while time.time() < deadline and not (run / "eval.json").exists():
+        time.sleep(0.2)
+    rows = read_csv(run / "progress.csv")
+    assert [int(r["update"]) for r in rows] == list(range(1, 31))  # one writer: every update once, none resumed
+    final = sweep(*argv, timeout=120)
+    assert final.returncode == 0 and ": skipped" in final.stdout
 
 
 def test_a_failing_run_is_reported_and_the_sweep_goes_on(tmp_path):
