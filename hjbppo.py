@@ -642,7 +642,7 @@ def load_file(path, need):  # a checkpoint (need="checkpoint"), or a model or ch
 def evaluate(agent, env_id, episodes, seed, video_dir=None):  # returns of u(x) = mu(x), videos to video_dir
     env = make_env(env_id, **({"render_mode": "rgb_array"} if video_dir else {}))
     if video_dir:
-        env = gym.wrappers.RecordVideo(env, video_dir, lambda _: True, name_prefix="eval", disable_logger=True)
+        env = gym.wrappers.RecordVideo(env, video_dir, lambda _: True, name_prefix=f"eval-seed{seed}", disable_logger=True)
     low, high, returns = env.action_space.low, env.action_space.high, []
     with torch.no_grad():
         for i in range(episodes):

@@ -662,7 +662,7 @@ def test_a_disk_that_videos_fill_is_one_line_in_training_and_in_eval(tmp_path):
                               capture_output=True, text=True, check=False)
         assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
         (line,) = proc.stderr.strip().splitlines()  # moviepy's page of ffmpeg output and RecordVideo's note: gone
-        assert re.fullmatch(rf"hjbppo\.py: error: cannot write {at}/r/videos/eval-episode-\d+\.mp4 \(No space left "
+        assert re.fullmatch(rf"hjbppo\.py: error: cannot write {at}/r/videos/eval-seed1-episode-\d+\.mp4 \(No space left "
                             rf"on device\); resume with: .* --resume {at}/r", line), line
         shutil.copytree(disk / "r", tmp_path / "copy")
         for extra in (["--capture-video"], []):  # an MP4, then (the disk full to the last byte) eval.json
@@ -673,7 +673,7 @@ def test_a_disk_that_videos_fill_is_one_line_in_training_and_in_eval(tmp_path):
             proc = subprocess.run([*script, "--eval", str(disk / "r"), "--eval-episodes", "30", *extra],
                                   capture_output=True, text=True, check=False)
             assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
-            file = rf"{at}/r/videos/eval-episode-\d+\.mp4" if extra else rf"{at}/r/eval\.json"
+            file = rf"{at}/r/videos/eval-seed1-episode-\d+\.mp4" if extra else rf"{at}/r/eval\.json"
             assert re.fullmatch(rf"hjbppo\.py: error: cannot write {file} \(No space left on device\); free space, then "
                                 "run the same command again", proc.stderr.strip().splitlines()[-1]), proc.stderr
         assert not (disk / "r" / "eval.json").exists()
@@ -683,7 +683,7 @@ def test_a_disk_that_videos_fill_is_one_line_in_training_and_in_eval(tmp_path):
     proc = subprocess.run([*script, "--resume", str(tmp_path / "copy")], capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stderr
     assert len(json.loads((tmp_path / "copy" / "eval.json").read_text())["returns"]) == 30
-    assert sorted(os.listdir(tmp_path / "copy" / "videos")) == sorted(f"eval-episode-{i}.mp4" for i in range(30))
+    assert sorted(os.listdir(tmp_path / "copy" / "videos")) == sorted(f"eval-seed1-episode-{i}.mp4" for i in range(30))
     assert [int(r["update"]) for r in read_csv(tmp_path / "copy" / "progress.csv")] == [1, 2]
 
 
@@ -928,21 +928,23 @@ def test_four_training_iterations_equal_stable_baselines3_learn(tmp_path, monkey
 
 
 # ----------------------------------------------------------------------------- videos, W&B, v5
-def test_capture_video_records_every_evaluation_episode(tmp_path):
+def test_capture_video_records_every_evaluation_episode_named_by_its_seed(tmp_path):
     import imageio
 
     run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "128", "--eval-episodes", "2", "--capture-video"))
-    again = hjbppo.parse_args(["--eval", run_dir, "--eval-episodes", "1", "--capture-video"])
-    os.rename(os.path.join(run_dir, "videos"), os.path.join(run_dir, "videos_train"))
-    hjbppo.evaluate_saved(again)
+    hjbppo.evaluate_saved(hjbppo.parse_args(["--eval", run_dir, "--eval-episodes", "1", "--seed", "7",
+                                             "--capture-video"]))  # beside the training's videos, none overwritten
     frames_per_episode = gym.make("Reacher-v4").spec.max_episode_steps + 1  # the reset frame, then one per step
-    for folder, n in (("videos_train", 2), ("videos", 1)):
-        files = sorted(os.listdir(os.path.join(run_dir, folder)))
-        assert files == [f"eval-episode-{i}.mp4" for i in range(n)]
-        with imageio.get_reader(os.path.join(run_dir, folder, files[0]), "ffmpeg") as reader:
+    files = sorted(os.listdir(os.path.join(run_dir, "videos")))
+    assert files == ["eval-seed1-episode-0.mp4", "eval-seed1-episode-1.mp4", "eval-seed7-episode-0.mp4"]
+    first = {}
+    for name in files:
+        with imageio.get_reader(os.path.join(run_dir, "videos", name), "ffmpeg") as reader:
             frames = [frame for frame in reader]  # iterated: list() would trust the reader's infinite length hint
         assert len(frames) == frames_per_episode and frames[0].ndim == 3
         assert len({f.tobytes() for f in frames}) > frames_per_episode // 2  # the arm moves
+        first[name] = frames[0].tobytes()
+    assert len(set(first.values())) == 3  # each episode starts elsewhere: seed 7's is not seed 1's first
 
 
 def wandb_records(path):
