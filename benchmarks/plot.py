@@ -3,9 +3,9 @@
     python benchmarks/plot.py [--results results]
 
 Writes results/figures/ (reward curves: a grid and one PNG per task; HJB losses in both forms; the Bellman loss;
-final return and area under the curve against lambda, lambda_<task>.png) and results/summary.md (the table, the
-per-task verdicts, stability, the across-task verdict, lambda sensitivity). Only finished runs (eval.json present)
-count; missing ones are listed. Statistics use rliable's stratified bootstrap
+final return and area under the curve against lambda: lambda_grid.png and lambda_<task>.png) and results/summary.md
+(the table, the per-task verdicts, stability, the across-task verdict, lambda sensitivity). Only finished runs
+(eval.json present) count; missing ones are listed. Statistics use rliable's stratified bootstrap
 (95% CIs, 2000 replications, a fixed random state, so the same results give the same numbers).
 """
 import argparse
@@ -189,23 +189,24 @@ def curves(runs, key, tasks, ylabel, log=False, variants=VARIANTS, zoom=False):
     return fig
 
 
-def lambda_figure(task, study, sweep):
-    """Final return and area under the curve against lambda (log axis), per form, mean and 95% CI over the lambda
-    seeds; Table 2's lambda from the study's runs at the same seeds; PPO's mean and CI as a horizontal band."""
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for ax, metric in zip(axes, ("final", "auc")):
-        for variant, (lam, m, lo, hi) in lambda_points(task, study, sweep, metric).items():
-            nudge = 0.94 if variant == "hjbppo" else 1.06  # side by side at the same lambda (log axis)
-            ax.errorbar(lam * nudge, m, yerr=[m - lo, hi - m], marker="o", capsize=3, color=STYLE[variant]["color"],
-                        ls=STYLE[variant]["ls"], label=STYLE[variant]["label"])
-        ppo = seed_scores(study.get((task, "ppo"), []), metric, LAMBDA_SEEDS)
-        if len(ppo):
-            m, ci = bootstrap(ppo[:, None], lambda x: np.array([np.mean(x)]))
-            ax.axhspan(ci[0][0], ci[1][0], color=STYLE["ppo"]["color"], alpha=0.15, lw=0)
-            ax.axhline(m[0], **{**STYLE["ppo"], "label": f"PPO (n={len(ppo)})"})
-        ax.axvline(PAPER_LAMBDA_HJB[task], color="k", lw=0.5, ls=":")
-        ax.set(xscale="log", xlabel="lambda_HJB (dotted: Table 2)", title=f"{task}: {METRIC_NAMES[metric]}")
-        ax.legend(fontsize=7)
+def lambda_figure(tasks, study, sweep):
+    """Per task a row: final return and area under the curve against lambda (log axis), per form, mean and 95% CI
+    over the lambda seeds; Table 2's lambda from the study's runs at the same seeds; PPO's mean and CI as a band."""
+    fig, axes = plt.subplots(len(tasks), 2, figsize=(10, 3.6 * len(tasks)), squeeze=False)
+    for task, row in zip(tasks, axes):
+        for ax, metric in zip(row, ("final", "auc")):
+            for variant, (lam, m, lo, hi) in lambda_points(task, study, sweep, metric).items():
+                nudge = 0.94 if variant == "hjbppo" else 1.06  # side by side at the same lambda (log axis)
+                ax.errorbar(lam * nudge, m, yerr=[m - lo, hi - m], marker="o", capsize=3,
+                            color=STYLE[variant]["color"], ls=STYLE[variant]["ls"], label=STYLE[variant]["label"])
+            ppo = seed_scores(study.get((task, "ppo"), []), metric, LAMBDA_SEEDS)
+            if len(ppo):
+                m, ci = bootstrap(ppo[:, None], lambda x: np.array([np.mean(x)]))
+                ax.axhspan(ci[0][0], ci[1][0], color=STYLE["ppo"]["color"], alpha=0.15, lw=0)
+                ax.axhline(m[0], **{**STYLE["ppo"], "label": f"PPO (n={len(ppo)})"})
+            ax.axvline(PAPER_LAMBDA_HJB[task], color="k", lw=0.5, ls=":")
+            ax.set(xscale="log", xlabel="lambda_HJB (dotted: Table 2)", title=f"{task}: {METRIC_NAMES[metric]}")
+            ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
 
@@ -416,8 +417,10 @@ def main(argv=None):
     drawn.update({f"hjb_loss_{form}.png": curves(runs, f"mse_f_{form}", tasks, f"MSE_f ({form} form)", log=True,
                                                  variants=VARIANTS[:3]) for form in ("paper", "consistent")})
     drawn["bellman_loss.png"] = curves(runs, "mse_u", tasks, "MSE_u", log=True)
-    drawn.update({f"lambda_{t}.png": lambda_figure(t, runs, sweep) for t in TASKS
-                  if any(k[0] == t for k in sweep)})
+    lambda_tasks = [t for t in TASKS if any(k[0] == t for k in sweep)]
+    drawn.update({f"lambda_{t}.png": lambda_figure([t], runs, sweep) for t in lambda_tasks})
+    if lambda_tasks:
+        drawn["lambda_grid.png"] = lambda_figure(lambda_tasks, runs, sweep)
     for name, fig in drawn.items():
         fig.savefig(os.path.join(figures, name), dpi=110)
         plt.close(fig)

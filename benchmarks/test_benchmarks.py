@@ -330,7 +330,7 @@ def test_reward_figure_draws_the_seed_means_of_the_csvs(local_results):
 
 def test_lambda_runs_go_to_their_own_cells_and_into_the_summary(tmp_path):
     argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "--seeds", "1", "--lambda-seeds", "1", "--lambda-factors",
-            "0.1", "--total-timesteps", "2048", "--results", str(tmp_path)]
+            "0.1", "--total-timesteps", "4096", "--results", str(tmp_path)]  # 2 updates, 81 episodes: final != auc
     proc = sweep(*argv, timeout=600)
     assert proc.returncode == 0 and "3/3 jobs complete" in proc.stdout, proc.stdout + proc.stderr
     for variant in ("hjbppo", "hjbppo-consistent"):
@@ -341,7 +341,19 @@ def test_lambda_runs_go_to_their_own_cells_and_into_the_summary(tmp_path):
     proc = subprocess.run([sys.executable, os.path.join(HERE, "plot.py"), "--results", str(tmp_path)],
                           capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stderr
-    assert (tmp_path / "figures" / "lambda_Reacher-v4.png").stat().st_size > 10_000
+    assert all((tmp_path / "figures" / f"lambda_{n}.png").exists() for n in ("Reacher-v4", "grid"))
+    study, sweep_runs = plot.load(str(tmp_path))[0], plot.load_lambda(str(tmp_path))[0]
+    final_ax, auc_ax = plot.lambda_figure(["Reacher-v4"], study, sweep_runs).axes
+    for variant in ("hjbppo", "hjbppo-consistent"):
+        run = tmp_path / "lambda" / "Reacher-v4" / variant / "lambda0.1" / "seed1"
+        by_hand = {final_ax: np.mean([float(r["episodic_return"]) for r in read_csv(run / "episodes.csv")]),
+                   auc_ax: np.mean([float(r["episodic_return"]) for r in read_csv(run / "progress.csv")])}
+        assert abs(by_hand[final_ax] - by_hand[auc_ax]) > 1e-6
+        for ax, want in by_hand.items():  # one seed: the point is that run's score, at lambda 0.1 (nudged apart)
+            (bar,) = [c for c in ax.containers if c.get_label() == plot.STYLE[variant]["label"]]
+            x, y = bar.lines[0].get_data()
+            nudge = 0.94 if variant == "hjbppo" else 1.06
+            np.testing.assert_allclose([x[0], y[0]], [0.1 * nudge, want], rtol=1e-9)
     summary = (tmp_path / "summary.md").read_text()
     assert "| Reacher-v4 | hjbppo | 0.1 | 1 |" in summary and "| Reacher-v4 | hjbppo-consistent | 0.1 | 1 |" in summary
     assert "Reacher-v4/hjbppo/lambda0.01 seeds 1 2 3 4 5" in summary  # planned by default, not run here
