@@ -141,7 +141,7 @@ MIN_SEEDS = 3  # below this a bootstrap over seeds is degenerate (one seed: a ze
 PLANNED_SEEDS = len(study_args([]).seeds)  # the study's seeds; a firm verdict before all of them is interim
 
 
-def verdict(lo, hi, n, anchor=False, equivalence=False):
+def verdict(lo, hi, n, anchor=False, equivalence=False, planned=None):
     if n < MIN_SEEDS:
         return f"too few seeds ({n}) for a verdict"
     if anchor:  # the SB3 row asks whether the two PPOs differ at all
@@ -153,7 +153,8 @@ def verdict(lo, hi, n, anchor=False, equivalence=False):
         word = "supported" if lo > 0.5 else "contradicted" if hi < 0.5 else None
     if word is None:
         return f"{'indistinguishable' if anchor else 'inconclusive'} at {n} seeds"
-    return word if n >= PLANNED_SEEDS else f"{word} (interim: {n} of {PLANNED_SEEDS} seeds)"
+    planned = planned or PLANNED_SEEDS
+    return word if n >= planned else f"{word} (interim: {n} of {planned} seeds)"
 
 
 def curves(runs, key, tasks, ylabel, log=False, variants=VARIANTS, zoom=False):
@@ -384,7 +385,7 @@ def lambda_section(study, sweep, missing):
                     x = seed_scores(group, metric, LAMBDA_SEEDS)
                     p, (plo, phi) = poi(x[:, None], ppo[metric][:, None]) if len(ppo[metric]) else (np.nan, (0, 1))
                     cells.append(f"{m:.1f} [{lo:.1f}, {hi:.1f}] | {p:.2f} [{plo:.2f}, {phi:.2f}] "
-                                 f"{verdict(plo, phi, min(len(x), len(ppo[metric])))}")
+                                 f"{verdict(plo, phi, min(len(x), len(ppo[metric])), planned=len(LAMBDA_SEEDS))}")
                 out.append(f"| {task} | {variant} | {lam:g}{' (Table 2)' if table2 else ''} | "
                            f"{len(seed_scores(group, 'final', LAMBDA_SEEDS))} | " + " | ".join(cells) + " |")
     return out + missing_line("lambda runs", missing)

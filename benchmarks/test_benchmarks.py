@@ -226,6 +226,8 @@ def test_probability_of_improvement_and_verdicts():
     assert plot.verdict(0.0, 0.4, 3) == "contradicted (interim: 3 of 10 seeds)"
     assert plot.verdict(0.6, 1.0, 4, anchor=True) == "hjbppo's PPO higher (interim: 4 of 10 seeds)"
     assert plot.verdict(0.3, 0.8, 3) == "inconclusive at 3 seeds"
+    assert plot.verdict(0.0, 0.4, 5, planned=5) == "contradicted"  # the lambda runs plan 5 seeds, not 10
+    assert plot.verdict(0.0, 0.4, 4, planned=5) == "contradicted (interim: 4 of 5 seeds)"
     # "equal performance": inside [0.25, 0.75] supports, excluding 0.5 contradicts, straddling 0.25 or 0.75 is open
     assert plot.verdict(0.3, 0.7, 10, equivalence=True) == "supported"
     assert plot.verdict(0.55, 0.7, 10, equivalence=True) == "supported"  # a difference, but inside the band
