@@ -131,9 +131,13 @@ def run_one(task, variant, seeds, lam, total_timesteps, results, checkpoint_ever
     own_session, stop = stop is not None, stop or stop_state()
     if all(finished(results, task, variant, s, lam) for s in seeds):
         return "skipped", 0.0, "already finished"
+    if stop["signal"]:
+        return "not started", 0.0, "the sweep is stopping"
     with claimed(results, task, variant, seeds, lam) as locks:
         if locks is None:
-            return "busy", 0.0, "another process trains it (a run left by a killed sweep?); rerun once it has ended"
+            return "busy", 0.0, (f"another process trains it (left by a killed sweep? its output: "
+                                 f"{os.path.dirname(job_path(results, task, variant, seeds, lam, ''))}/); "
+                                 "rerun once it has ended")
         if all(finished(results, task, variant, s, lam) for s in seeds):  # it ended since the check above
             return "skipped", 0.0, "already finished"
         cmd = command(task, variant, seeds, lam, total_timesteps, results, checkpoint_every, engine)
