@@ -248,7 +248,8 @@ def report(results_iter, total):
         if status != "skipped":
             durations.append(seconds)
         rate = durations and (time.time() - start) / len(durations)  # wall seconds per run, all workers together
-        left = f"{(total - done) * rate / 3600:.1f} h left" if durations else "time left unknown"
+        left = "stopping" if status == "stopped" else f"{(total - done) * rate / 3600:.1f} h left" if durations else \
+            "time left unknown"
         failures = sum(s.startswith("failed") for _, s, _ in unfinished)
         print(f"[{done}/{total}] {job_name(*job)}: {status} in {seconds / 60:.1f} min | failures {failures} | {left}"
               + (f"\n    {last}" if status.startswith("failed") or status == "busy" else ""), flush=True)

@@ -4,6 +4,7 @@ import csv
 import itertools
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -136,6 +137,7 @@ def test_ctrl_c_checkpoints_the_running_job_and_starts_no_other(tmp_path):
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, out + err
     assert "stopped by SIGINT: 0/2 jobs complete, 1 checkpointed, 0 failed" in out
+    assert re.search(r"\[1/2\] Reacher-v4/ppo/seed1: stopped in [\d.]+ min \| failures 0 \| stopping\n", out), out
     assert not (tmp_path / "Reacher-v4" / "hjbppo").exists()  # no job started after the signal
     log = (tmp_path / ".jobs" / "Reacher-v4" / "ppo" / "seeds1.log").read_text()
     assert log.count("SIGINT: stopping after this step") == 1  # the signal reached the run once, not twice
