@@ -37,7 +37,8 @@ FORMAT = "hjbppo-1"  # tag inside every checkpoint/model file, so a foreign file
 TIMING_COLUMNS = ("sps", "rollout_s", "update_s")
 PROGRESS_COLUMNS = ("update", "global_step", *TIMING_COLUMNS, "episodic_return", "mse_u",
                     "mse_f", "mse_f_paper", "mse_f_consistent",  # HJBPPO: the trained form's MSE_f, and both forms
-                    "policy_loss", "entropy", "approx_kl", "clipfrac", "explained_variance", "learning_rate")
+                    "policy_loss", "entropy", "approx_kl", "clipfrac", "explained_variance", "learning_rate",
+                    "grad_norm_actor", "grad_norm_critic", "clip_scale_actor", "clip_scale_critic")
 
 
 def fail(message, code=2):
@@ -89,6 +90,19 @@ def clipped_surrogate_loss(new_logprob, old_logprob, advantages, clip_coef):
     ratio = torch.exp(new_logprob - old_logprob)
     clipped = torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
     return -torch.min(ratio * advantages, clipped * advantages).mean(-1)
+
+
+def clip_gradients(params, max_norm, mode):
+    """Scales the gradients of params = [actor's, critic's] (each [P], or [K, P] for K seeds) to a norm of at most
+    max_norm, as torch's clip_grad_norm_ does (max_norm / (norm + 1e-6), at most 1): one norm over both networks
+    (joint, as SB3), or each network's own (apart: Algorithm 1's two steps, lines 7 and 9). Returns each network's
+    norm before the clip and the factor applied to it, both [2] (or [2, K])."""
+    norms = torch.stack([torch.linalg.vector_norm(p.grad, dim=-1) for p in params])
+    total = torch.linalg.vector_norm(norms, dim=0, keepdim=True) if mode == "joint" else norms
+    scales = (max_norm / (total + 1e-6)).clamp(max=1.0).expand_as(norms)
+    for p, scale in zip(params, scales):
+        p.grad.mul_(scale.unsqueeze(-1))
+    return norms, scales
 
 
 def ppo_hjb_loss(agent, mb, args):
@@ -243,16 +257,16 @@ def update_networks(agent, optimizer, batch, perms, args):
     """Algorithm 1, lines 5-9: minibatch Adam steps on ppo_hjb_loss per epoch's permutation, as SB3; mean losses."""
     batch_size, mbs = len(batch["obs"]), args.minibatch_size
     flat_params = [p for group in optimizer.param_groups for p in group["params"]]
-    losses, new_logprobs = [], torch.zeros((len(perms), batch_size), device=args.device)
+    losses, new_logprobs = [], torch.zeros((len(perms), batch_size), dtype=batch["logprobs"].dtype, device=args.device)
     for epoch, perm in enumerate(perms):
         shuffled = {k: v[perm] for k, v in batch.items()}  # one gather per epoch; minibatches are views
         for start in range(0, batch_size, mbs):
             loss, parts, new_logprob = ppo_hjb_loss(agent, {k: v[start:start + mbs] for k, v in shuffled.items()}, args)
             optimizer.zero_grad(set_to_none=False)  # the grads stay views into make_optimizer's buffers
             loss.backward()
-            nn.utils.clip_grad_norm_(flat_params, args.max_grad_norm, foreach=True)
+            norms, scales = clip_gradients(flat_params, args.max_grad_norm, args.clip_grad)
             optimizer.step()
-            losses.append(parts)
+            losses.append({**parts, **clip_record(norms, scales)})
             new_logprobs[epoch, perm[start:start + mbs]] = new_logprob.detach()
     if args.norm_obs:  # frozen during the update above; refreshed for the next rollout
         agent.obs_mean, agent.obs_var, agent.obs_count = update_running_moments(
@@ -263,7 +277,8 @@ def update_networks(agent, optimizer, batch, perms, args):
 def mean_losses(losses):
     """{name: mean over the minibatches} of the loss parts. A float32 column mean depends on how many columns are
     stacked with it; stacks of 2 or 3, as here, reproduce the committed study's logs bit for bit."""
-    means, groups = {}, [("mse_u", "policy_loss")]
+    means, groups = {}, [("mse_u", "policy_loss"), ("grad_norm_actor", "grad_norm_critic")]
+    groups.append(("clip_scale_actor", "clip_scale_critic"))
     groups.append(("mse_f", "mse_f_paper", "mse_f_consistent"))  # HJBPPO
     for keys in groups:
         stacked = torch.stack([torch.stack([m[k] for k in keys], -1) for m in losses])  # [minibatches, ..., keys]
@@ -304,6 +319,8 @@ def parse_args(argv=None):
     a("--ent-coef", type=float, default=0.0, help="SB3 default")
     a("--vf-coef", type=float, default=0.5, help="SB3 default; gives Algorithm 1's 0.5 * MSE_u")
     a("--max-grad-norm", type=float, default=0.5, help="SB3 default")
+    a("--clip-grad", choices=("joint", "apart"), default="joint",
+      help="joint: one norm over actor and critic (SB3); apart: each network's own (Algorithm 1, lines 7 and 9)")
     a("--norm-adv", action=argparse.BooleanOptionalAction, default=True, help="SB3 default: per-minibatch")
     a("--anneal-lr", action="store_true", help="linear learning-rate decay to 0 (SB3 default: constant)")
     a("--norm-obs", action="store_true", help="running observation normalisation inside the networks")
@@ -552,6 +569,11 @@ def save_file(path, data):  # via a .tmp and a rename: a failed write leaves the
         raise OSError(e.errno, e.strerror, path) from None  # f.write's error does not name the file
 
 
+def clip_record(norms, scales):  # the clip's logged columns, from clip_gradients' [2, ...] norms and factors
+    return {"grad_norm_actor": norms[0], "grad_norm_critic": norms[1], "clip_scale_actor": scales[0],
+            "clip_scale_critic": scales[1]}
+
+
 def log_update(run, args, batch, episodes, losses, new_logprobs, entropy, learning_rate, rollout_s, update_s):
     """A progress row, TensorBoard (and W&B) scalars and a console line; the HJB loss at any lambda, as the paper."""
     start_step = run["global_step"] - len(batch["obs"])
@@ -572,7 +594,8 @@ def log_update(run, args, batch, episodes, losses, new_logprobs, entropy, learni
            1 - (batch["returns"] - batch["values"]).var().item() / var_y, "learning_rate": learning_rate}
     run["progress"].writerow([row[k] for k in PROGRESS_COLUMNS])
     run["progress_file"].flush(), run["episodes_file"].flush()
-    tags = {k: "losses/" + k for k in ("policy_loss", "entropy", "approx_kl", "clipfrac", "explained_variance")}
+    tags = {k: "losses/" + k for k in ("policy_loss", "entropy", "approx_kl", "clipfrac", "explained_variance",
+                                       "grad_norm_actor", "grad_norm_critic", "clip_scale_actor", "clip_scale_critic")}
     tags.update(learning_rate="charts/learning_rate", mse_u="losses/value_loss")
     tags.update({k: "losses/hjb_loss" + k[5:] for k in ("mse_f", "mse_f_paper", "mse_f_consistent")})  # HJBPPO
     for tag, value in {"charts/SPS": sps, **{tag: row[key] for key, tag in tags.items()}}.items():

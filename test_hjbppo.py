@@ -302,6 +302,88 @@ def test_minibatch_loss_and_step_equal_plain_reference(tmp_path):
         assert torch.allclose(a, b, rtol=1e-10, atol=1e-14), name
 
 
+def leaf_with_grad(grad):
+    p = torch.zeros_like(grad, requires_grad=True)
+    p.grad = grad.clone()
+    return p
+
+
+@pytest.mark.parametrize("mode", ["joint", "apart"])
+def test_clip_gradients_by_hand_and_against_clip_grad_norm(mode):
+    """Actor gradient norm 5, critic 12 (13 together), clipped to 0.5: by hand, and against torch's clip_grad_norm_
+    once over both (joint) or once per network (apart); gradients under the limit are left alone."""
+    grads = [torch.tensor([3.0, 4.0]), torch.tensor([0.0, 12.0, 0.0])]
+    params, copies = [leaf_with_grad(g) for g in grads], [leaf_with_grad(g) for g in grads]
+    norms, scales = hjbppo.clip_gradients(params, 0.5, mode)
+    assert norms.tolist() == pytest.approx([5.0, 12.0])
+    assert scales.tolist() == pytest.approx([0.5 / 13] * 2 if mode == "joint" else [0.5 / 5, 0.5 / 12], rel=1e-5)
+    for group in ([copies] if mode == "joint" else [[c] for c in copies]):
+        torch.nn.utils.clip_grad_norm_(group, 0.5)
+    for p, c in zip(params, copies):
+        assert torch.equal(p.grad, c.grad)
+    small = [leaf_with_grad(torch.tensor([0.3, 0.0])), leaf_with_grad(torch.tensor([0.4]))]  # 0.5 together
+    _, scales = hjbppo.clip_gradients(small, 0.45, mode)
+    assert scales.tolist() == pytest.approx([0.45 / 0.5] * 2 if mode == "joint" else [1.0, 1.0], rel=1e-5)
+    assert small[1].grad.item() == pytest.approx(0.4 * 0.9 if mode == "joint" else 0.4, rel=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["joint", "apart"])
+def test_clip_gradients_on_seed_rows_clips_each_seed_alone(mode):
+    """The batched engine's [K, P] gradients: row k is clipped as seed k's own [P] gradients would be."""
+    g = torch.Generator().manual_seed(0)
+    rows = [leaf_with_grad(torch.randn(3, n, generator=g) * torch.tensor([[0.1], [1.0], [10.0]])) for n in (4, 6)]
+    singles = [[leaf_with_grad(r.grad[k]) for r in rows] for k in range(3)]
+    norms, scales = hjbppo.clip_gradients(rows, 0.5, mode)
+    assert norms.shape == scales.shape == (2, 3)
+    for k, params in enumerate(singles):
+        one_norms, one_scales = hjbppo.clip_gradients(params, 0.5, mode)
+        assert torch.allclose(norms[:, k], one_norms) and torch.allclose(scales[:, k], one_scales)
+        assert all(torch.allclose(r.grad[k], p.grad) for r, p in zip(rows, params))
+    assert scales[:, 0].tolist() == [1.0, 1.0] and (scales[:, 2] < 0.1).all()  # the rows differ: each is its own
+
+
+@pytest.mark.parametrize("mode", ["joint", "apart"])
+def test_update_networks_steps_as_a_plain_loop_with_each_learning_rate_and_clip(tmp_path, mode):
+    """update_networks (flat buffers, fused Adam, clip_gradients) against plain per-layer Adam at alpha_1 (actor)
+    and alpha_2 (critic) with torch's clip_grad_norm_ over both networks or over each; and its logged clip columns."""
+    args = run_args(tmp_path, "--lambda-hjb", "0.3", "--critic-learning-rate", "1e-3", "--clip-grad", mode,
+                    "--minibatch-size", "32", "--update-epochs", "2")
+    args.dt, B = 0.02, 64
+    agent = float64_agent(obs_dim=5, act_dim=2, seed=6)
+    plain = copy.deepcopy(agent)
+    g = torch.Generator().manual_seed(7)
+    batch = {k: torch.randn(B, *shape, generator=g, dtype=torch.float64) for k, shape in
+             (("obs", (5,)), ("actions", (2,)), ("advantages", ()), ("returns", ()), ("values", ()), ("rewards", ()))}
+    batch["next_obs"] = batch["obs"] + 0.02 * torch.randn(B, 5, generator=g, dtype=torch.float64)
+    batch["logprobs"] = -2.0 + 0.1 * torch.randn(B, generator=g, dtype=torch.float64)
+    perms = [torch.randperm(B, generator=g) for _ in range(2)]
+    losses, _ = hjbppo.update_networks(agent, hjbppo.make_optimizer(agent, args), batch, perms, args)
+    actor, critic = [*plain.actor_mean.parameters(), plain.actor_logstd], list(plain.critic.parameters())
+    opt = torch.optim.Adam([{"params": actor, "lr": 3e-4}, {"params": critic, "lr": 1e-3}], eps=1e-5, foreach=False)
+    logged = []
+    for perm in perms:
+        for start in (0, 32):
+            opt.zero_grad()
+            hjbppo.ppo_hjb_loss(plain, {k: v[perm[start:start + 32]] for k, v in batch.items()}, args)[0].backward()
+            norms = [torch.linalg.vector_norm(torch.cat([p.grad.reshape(-1) for p in ps])).item()
+                     for ps in (actor, critic)]
+            if mode == "joint":
+                torch.nn.utils.clip_grad_norm_(actor + critic, 0.5, foreach=False)
+                scales = [min(1.0, 0.5 / (math.hypot(*norms) + 1e-6))] * 2
+            else:
+                scales = [min(1.0, 0.5 / (n + 1e-6)) for n in norms]
+                for ps in (actor, critic):
+                    torch.nn.utils.clip_grad_norm_(ps, 0.5, foreach=False)
+            opt.step()
+            logged.append(norms + scales)
+    for (name, a), b in zip(agent.named_parameters(), plain.parameters()):
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-12), name
+    want = np.mean(logged, axis=0)
+    got = [losses[k] for k in ("grad_norm_actor", "grad_norm_critic", "clip_scale_actor", "clip_scale_critic")]
+    assert got == pytest.approx(want.tolist(), rel=1e-9)
+    assert (got[2] == got[3]) == (mode == "joint") and got[3] < 1.0  # the HJB term's critic gradient is clipped
+
+
 def test_update_running_moments_matches_numpy():
     rng = np.random.default_rng(0)
     chunks = [rng.normal(3.0, 2.0, size=(n, 4)) for n in (10, 1, 57)]

@@ -5,10 +5,11 @@
 
 The K agents' parameters are stacked along a leading seed axis and trained with batched matmuls (torch.baddbmm), so
 one minibatch step costs little more than one seed's; hjbppo.py's math (gaussian_logprob, compute_gae, hjb_residual,
-the clipped objective, ppo_hjb_loss, mean_losses) runs unchanged on the [K, B, ...] tensors. Seed k draws its initial
-weights, rollout noise and minibatch orders from its own torch.Generator, in the order and from the stream of
-`hjbppo.py --seed k`, and its envs are seeded as hjbppo.py seeds them. Per seed: minibatch permutations, advantage
-normalisation, gradient-norm clipping; Adam is elementwise, so it is per seed exactly.
+the clipped objective, ppo_hjb_loss, clip_gradients, mean_losses) runs unchanged on the [K, B, ...] tensors. Seed k
+draws its initial weights, rollout noise and minibatch orders from its own torch.Generator, in the order and from
+the stream of `hjbppo.py --seed k`, and its envs are seeded as hjbppo.py seeds them. Per seed: minibatch
+permutations, advantage normalisation, the gradient clip (--clip-grad joint or apart); Adam is elementwise, so it is
+per seed exactly.
 
 Each seed writes DIR/seed<k>/ as hjbppo.py writes a run (config.json naming this engine, progress.csv, episodes.csv,
 TensorBoard events, model.pt that `hjbppo.py --eval` reads, eval.json). Its timing columns are the batch's time
@@ -197,8 +198,8 @@ def compute_advantages(agent, ro, args, rewards=None):
 
 
 def update_networks(agent, optimizer, batch, perms, args):
-    """hjbppo.update_networks for K seeds: perms [epochs, K, T * N]; each seed's gradient norm is clipped alone
-    (as torch's clip_grad_norm_ does it: max_norm / (norm + 1e-6), at most 1)."""
+    """hjbppo.update_networks for K seeds: perms [epochs, K, T * N]; each seed's gradients are clipped alone
+    (hjbppo.clip_gradients on the [K, P] rows)."""
     K, batch_size = batch["advantages"].shape
     flat_params = [p for group in optimizer.param_groups for p in group["params"]]
     losses, new_logprobs = [], torch.zeros((len(perms), K, batch_size), device=args.device)
@@ -210,13 +211,9 @@ def update_networks(agent, optimizer, batch, perms, args):
             loss, parts, new_logprob = hjbppo.ppo_hjb_loss(agent, mb, args)
             optimizer.zero_grad(set_to_none=False)
             loss.sum().backward()  # the seeds share no parameter: each gets its own gradient
-            norms = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(p.grad, dim=1)
-                                                          for p in flat_params]), dim=0)
-            coef = (args.max_grad_norm / (norms + 1e-6)).clamp(max=1.0)
-            for p in flat_params:
-                p.grad.mul_(coef[:, None])
+            norms, scales = hjbppo.clip_gradients(flat_params, args.max_grad_norm, args.clip_grad)  # per seed
             optimizer.step()
-            losses.append(parts)
+            losses.append({**parts, **hjbppo.clip_record(norms, scales)})
             new_logprobs[epoch, rows, perm[:, start:start + args.minibatch_size]] = new_logprob.detach()
     if args.norm_obs:
         for k in range(K):

@@ -22,7 +22,7 @@ import numpy as np  # noqa: E402
 from rliable import library as rly  # noqa: E402
 from rliable import metrics  # noqa: E402
 
-from replicate import ROOT, SB3_TASKS, TASKS, VARIANTS, grid  # noqa: E402
+from replicate import ARMS, ROOT, SB3_TASKS, TASKS, VARIANTS, grid  # noqa: E402
 from replicate import parse_args as study_args  # noqa: E402
 
 sys.path.insert(0, ROOT)
@@ -57,14 +57,15 @@ def read_csv(path):
 
 def load(results):
     """{(task, variant): [run, ...]} of the study's finished runs, and its runs that have not finished, in its order."""
-    study = [(t, v, seeds) for t, v, seeds, lam in grid(study_args(["--results", results])) if lam is None]
+    study = [(t, v, seeds) for t, v, seeds, lam, arm in grid(study_args(["--results", results]))
+             if lam is None and arm is None]
     return load_cells(results, [((t, v), os.path.join(results, t, v)) for t in TASKS for v in VARIANTS], study)
 
 
 def load_lambda(results):
     """{(task, variant, lambda): [run, ...]} of the finished lambda-sensitivity runs, and the missing ones."""
     args = study_args(["--results", results, "--tasks", *TASKS])
-    planned = [((t, v, lam), seeds) for t, v, seeds, lam in grid(args) if lam is not None]
+    planned = [((t, v, lam), seeds) for t, v, seeds, lam, arm in grid(args) if lam is not None]
     base = os.path.join(results, "lambda")
     cells = [((t, v, float(d[6:])), os.path.join(base, t, v, d)) for t in TASKS for v in VARIANTS[1:3]
              if os.path.isdir(os.path.join(base, t, v)) for d in sorted(os.listdir(os.path.join(base, t, v)))
@@ -72,6 +73,13 @@ def load_lambda(results):
     cells += [(key, os.path.join(base, key[0], key[1], f"lambda{key[2]:g}")) for key, _ in planned
               if key not in dict(cells)]
     return load_cells(results, cells, [(*key, seeds) for key, seeds in planned])
+
+
+def load_arm(results, arm):
+    """{(task, variant): [run, ...]} of an arm's finished runs (results/<arm>/...), and its missing ones."""
+    planned = [(t, v, seeds) for t, v, seeds, lam, a in grid(study_args(["--results", results])) if a == arm]
+    return load_cells(results, [((t, v), os.path.join(results, arm, t, v)) for t in ARMS[arm]["tasks"]
+                                for v in ARMS[arm]["variants"]], planned)
 
 
 def load_cells(results, cells, planned):
@@ -98,12 +106,15 @@ def load_cells(results, cells, planned):
 
 def scores(run):
     """final: mean return of the episodes that ended in the last 100k steps; auc: mean of the learning curve
-    (the 50-episode running return at every update), i.e. the area under it over its length; init: its first point."""
-    ep, curve = run["episodes"], run["progress"]["episodic_return"]
-    last = ep["global_step"] > run["progress"]["global_step"][-1] - LAST_STEPS
-    return {"final": float(np.mean(ep["episodic_return"][last])), "auc": float(np.nanmean(curve)),
-            "init": float(curve[0]), "eval": run["eval"], "seed": run["seed"], **stability(run),
-            "kl": float(np.nanmedian(run["progress"]["approx_kl"]))}
+    (the 50-episode running return at every update), i.e. the area under it over its length; init: its first point;
+    kl: the median over updates of approx_kl; ev: the mean explained variance of the second half of training."""
+    ep, progress = run["episodes"], run["progress"]
+    last = ep["global_step"] > progress["global_step"][-1] - LAST_STEPS
+    late = progress["global_step"] > progress["global_step"][-1] / 2
+    return {"final": float(np.mean(ep["episodic_return"][last])), "auc": float(np.nanmean(progress["episodic_return"])),
+            "init": float(progress["episodic_return"][0]), "eval": run["eval"], "seed": run["seed"], **stability(run),
+            "kl": float(np.nanmedian(progress["approx_kl"])),
+            "ev": float(np.nanmean(progress["explained_variance"][late]))}
 
 
 def stability(run):
@@ -141,18 +152,23 @@ MIN_SEEDS = 3  # below this a bootstrap over seeds is degenerate (one seed: a ze
 PLANNED_SEEDS = len(study_args([]).seeds)  # the study's seeds; a firm verdict before all of them is interim
 
 
-def verdict(lo, hi, n, anchor=False, equivalence=False, planned=None):
+ANCHOR = ("hjbppo's PPO", "SB3")  # the names in a verdict on P(hjbppo's PPO > SB3's)
+
+
+def verdict(lo, hi, n, names=None, equivalence=False, planned=None):
+    """The verdict on the claim "X > Y" from the CI [lo, hi] of P(X > Y); names = (X, Y): which is higher, or
+    neither (the SB3 anchor, the clip's own effect)."""
     if n < MIN_SEEDS:
         return f"too few seeds ({n}) for a verdict"
-    if anchor:  # the SB3 row asks whether the two PPOs differ at all
-        word = "hjbppo's PPO higher" if lo > 0.5 else "SB3 higher" if hi < 0.5 else None
+    if names:
+        word = f"{names[0]} higher" if lo > 0.5 else f"{names[1]} higher" if hi < 0.5 else None
     elif equivalence:  # "equal performance": the CI inside the band supports it, one that excludes 0.5 contradicts it
         word = "supported" if EQUIVALENCE[0] <= lo and hi <= EQUIVALENCE[1] else \
             "contradicted" if lo > 0.5 or hi < 0.5 else None
     else:
         word = "supported" if lo > 0.5 else "contradicted" if hi < 0.5 else None
     if word is None:
-        return f"{'indistinguishable' if anchor else 'inconclusive'} at {n} seeds"
+        return f"{'indistinguishable' if names else 'inconclusive'} at {n} seeds"
     planned = planned or PLANNED_SEEDS
     return word if n >= planned else f"{word} (interim: {n} of {planned} seeds)"
 
@@ -267,7 +283,8 @@ def table(runs, missing):
         if (task, x) in s and (task, y) in s:
             p, (lo, hi) = poi(np.array([[g[metric]] for g in s[task, x]]), np.array([[g[metric]] for g in s[task, y]]))
             n = min(len(s[task, x]), len(s[task, y]))
-            word = verdict(lo, hi, n, anchor=y == "sb3-ppo", equivalence=claim == "equal performance")
+            word = verdict(lo, hi, n, names=ANCHOR if y == "sb3-ppo" else None,
+                           equivalence=claim == "equal performance")
             out.append(f"| {task} | {claim} | {metric} | {x} > {y} | {p:.2f} [{lo:.2f}, {hi:.2f}] | {word} |")
     out += stability_section(s) + policy_step_section(s) + across_tasks_section(s)
     return out + missing_line("runs", missing)
@@ -391,6 +408,179 @@ def lambda_section(study, sweep, missing):
     return out + missing_line("lambda runs", missing)
 
 
+def score_matrix(s, variant, metric, tasks, n):
+    """[seeds, tasks]: each task's first n seeds (the lowest seed numbers) of the variant's scores."""
+    return np.array([[g[metric] for g in sorted(s[t, variant], key=lambda g: g["seed"])[:n]] for t in tasks]).T
+
+
+def normaliser(joint, tasks):
+    """Per task (initial-policy score, PPO's mean final score) of the study (the joint clip), as the IQM's."""
+    init = np.array([np.mean([g["init"] for v in VARIANTS[:3] for g in joint[t, v]]) for t in tasks])
+    return init, np.array([np.mean([g["final"] for g in joint[t, "ppo"]]) for t in tasks])
+
+
+APART_RULES = [
+    "Rules (fixed before any clip-apart run was read). The arm: the study's 300 runs again with `--clip-grad apart` "
+    "(Algorithm 1's two steps: the actor's and the critic's gradients each clipped to 0.5 on its own), in "
+    "results/clip-apart/. *-apart* and *-joint* name a variant's runs with the clip apart and the study's (joint) "
+    "runs.",
+    "1. Per task, on the claim's metric (above), P(X-apart > PPO-apart) and P(X-apart > PPO-joint) for both forms, "
+    "with the study's verdict rule (the equivalence band for \"equal performance\"); across tasks the same on final "
+    "return and area under the curve.",
+    "2. The clip's own effect on each variant: P(X-apart > X-joint) per task on the claim's metric and across tasks; "
+    "*apart higher* or *joint higher* where the CI excludes 0.5, otherwise indistinguishable.",
+    "3. The deficit, per form: with N the IQM of normalised final scores (as above: PPO-joint's mean = 1), "
+    "D_joint = N(PPO-joint) - N(X-joint) and D_apart = N(PPO-apart) - N(X-apart). The joint clip's part of the "
+    "deficit is D_joint - D_apart, its share (D_joint - D_apart) / D_joint; D_apart stays with the HJB term. CIs "
+    "from the stratified bootstrap of all four arms. \"The clip explains part of the deficit\" is supported where "
+    "the CI of D_joint - D_apart lies above 0; \"the HJB term keeps a deficit with the clip apart\" where the CI of "
+    "D_apart lies above 0.",
+    "4. The mechanism: per (task, form) cell and clip mode, the return (X's mean final return normalised by the same "
+    "clip's PPO: (X - init) / (PPO - init)), the actor's KL ratio (mean over seeds of each run's median approx_kl, "
+    "X / PPO of the same clip) and the critic's explained-variance gap (PPO's mean minus X's, each run's mean over the "
+    "second half of training). Spearman's rho across the cells between the return and each of the two, with a 95% "
+    "CI from 2000 bootstrap resamples of the cells (fixed seed), per clip mode and pooled. A quantity *tracks the "
+    "return* where its CI excludes 0 in the expected direction (KL ratio: positive; explained-variance gap: "
+    "negative); one tracks it *better* than the other where the CI of |rho_KL| - |rho_EV| (the same resamples) "
+    "excludes 0."]
+
+
+def clip_apart_section(joint, apart, missing):
+    """The clip-apart arm against the study: the verdicts, the clip's own effect, the deficit and the mechanism."""
+    out = ["", "## The gradient clip apart (Algorithm 1, lines 7 and 9)", "", *"\n\n".join(APART_RULES).split("\n"),
+           "", "| task | claim metric | comparison | P(X > Y) [95% CI] | verdict |", "|---|---|---|---|---|"]
+    rows = [(t, f"{x}-apart", f"{y}-{c}", (t, x), (t, y), a, b) for t in TASKS for x in VARIANTS[1:3]
+            for y, c, a, b in (("ppo", "apart", apart, apart), ("ppo", "joint", apart, joint))]
+    rows += [(t, f"{x}-apart", f"{x}-joint", (t, x), (t, x), apart, joint) for t in TASKS for x in VARIANTS[:3]]
+    for task, xname, yname, xkey, ykey, xs, ys in rows:
+        if xkey not in xs or ykey not in ys:
+            continue
+        claim, metric = CLAIMS[task]
+        p, (lo, hi) = poi(*(np.array([[g[metric]] for g in grp[key]]) for grp, key in ((xs, xkey), (ys, ykey))))
+        n = min(len(xs[xkey]), len(ys[ykey]))
+        own = xkey == ykey  # the clip's own effect on a variant
+        word = verdict(lo, hi, n, names=("apart", "joint") if own else None,
+                       equivalence=claim == "equal performance" and not own)
+        out.append(f"| {task} | {metric} | {xname} > {yname} | {p:.2f} [{lo:.2f}, {hi:.2f}] | {word} |")
+    tasks = [t for t in TASKS if all((t, v) in arm for v in VARIANTS[:3] for arm in (joint, apart))]
+    if not tasks:
+        return out + ["", "(no task has finished clip-apart runs of every variant yet)"] + missing_line(
+            "clip-apart runs", missing)
+    n = min(len(arm[t, v]) for t in tasks for v in VARIANTS[:3] for arm in (joint, apart))
+    interim = f" (interim: {len(tasks)} of {len(TASKS)} tasks)" if len(tasks) < len(TASKS) else ""
+    out += ["", f"Across tasks ({len(tasks)} tasks, the first {n} seeds of each):", "",
+            "| comparison | metric | P(X > Y) [95% CI] | verdict |", "|---|---|---|---|"]
+    pairs = [(f"{x}-apart", f"ppo-{c}", (apart, x), (apart if c == "apart" else joint, "ppo"), None)
+             for x in VARIANTS[1:3] for c in ("apart", "joint")]
+    pairs += [(f"{x}-apart", f"{x}-joint", (apart, x), (joint, x), ("apart", "joint")) for x in VARIANTS[:3]]
+    for xname, yname, (xs, x), (ys, y), names in pairs:
+        for metric in ("final", "auc"):
+            p, (lo, hi) = poi(score_matrix(xs, x, metric, tasks, n), score_matrix(ys, y, metric, tasks, n))
+            out.append(f"| {xname} > {yname} | {metric} | {p:.2f} [{lo:.2f}, {hi:.2f}] | "
+                       f"{verdict(lo, hi, n, names=names)}{interim} |")
+    init, ppo_final = normaliser(joint, tasks)
+
+    def deficits(pj, xj, pa, xa):  # rule 3 on normalised [seeds, tasks] scores
+        iqm = [metrics.aggregate_iqm((m - init) / (ppo_final - init)) for m in (pj, xj, pa, xa)]
+        d_joint, d_apart = iqm[0] - iqm[1], iqm[2] - iqm[3]
+        return np.array([d_joint, d_apart, d_joint - d_apart, (d_joint - d_apart) / d_joint])
+
+    out += ["", "The deficit (rule 3), IQM of normalised final scores, [95% CI]:", "",
+            "| form | D_joint | D_apart (the HJB term's) | D_joint - D_apart (the clip's) | the clip's share |",
+            "|---|---|---|---|---|"]
+    for x in VARIANTS[1:3]:
+        arms = [score_matrix(a, v, "final", tasks, n) for a, v in ((joint, "ppo"), (joint, x), (apart, "ppo"),
+                                                                     (apart, x))]
+        m, ci = bootstrap(tuple(arms), deficits)
+        out.append(f"| {x} | " + " | ".join(f"{m[i]:.3f} [{ci[0][i]:.3f}, {ci[1][i]:.3f}]" for i in range(4)) + " |")
+    return out + mechanism_section(joint, apart, tasks) + missing_line("clip-apart runs", missing)
+
+
+def mechanism_cells(joint, apart, tasks):
+    """Rule 4's cells: (task, form, clip, normalised return, KL ratio, explained-variance gap)."""
+    init, _ = normaliser(joint, tasks)
+    cells = []
+    for i, task in enumerate(tasks):
+        for clip, arm in (("joint", joint), ("apart", apart)):
+            ppo = {k: np.mean([g[k] for g in arm[task, "ppo"]]) for k in ("final", "kl", "ev")}
+            for x in VARIANTS[1:3]:
+                mine = {k: np.mean([g[k] for g in arm[task, x]]) for k in ("final", "kl", "ev")}
+                cells.append((task, x, clip, (mine["final"] - init[i]) / (ppo["final"] - init[i]),
+                              mine["kl"] / ppo["kl"], ppo["ev"] - mine["ev"]))
+    return cells
+
+
+def spearman_ci(ret, kl, ev):
+    """rho(return, KL ratio), rho(return, EV gap) and |rho_KL| - |rho_EV|, each with a 95% CI over resampled cells."""
+    from scipy.stats import spearmanr
+
+    def stats(idx):
+        rk, re = spearmanr(ret[idx], kl[idx])[0], spearmanr(ret[idx], ev[idx])[0]
+        return np.array([rk, re, abs(rk) - abs(re)])
+    rng = np.random.default_rng(0)
+    boot = np.array([stats(rng.integers(0, len(ret), len(ret))) for _ in range(REPS)])
+    lo, hi = np.nanpercentile(boot, [100 * (1 - CI) / 2, 100 * (1 + CI) / 2], axis=0)
+    return stats(np.arange(len(ret))), lo, hi
+
+
+def mechanism_section(joint, apart, tasks):
+    cells = mechanism_cells(joint, apart, tasks)
+    out = ["", "The mechanism (rule 4): per cell the normalised return, the actor's KL ratio and the critic's "
+           "explained-variance gap, against the same clip's PPO:", "",
+           "| task | form | return joint | return apart | KL ratio joint | KL ratio apart | EV gap joint | "
+           "EV gap apart |", "|---|---|---|---|---|---|---|---|"]
+    by = {(t, x, c): (r, k, e) for t, x, c, r, k, e in cells}
+    for task in tasks:
+        for x in VARIANTS[1:3]:
+            j, a = by[task, x, "joint"], by[task, x, "apart"]
+            out.append(f"| {task} | {x} | {j[0]:.2f} | {a[0]:.2f} | {j[1]:.2f} | {a[1]:.2f} | {j[2]:.3f} | "
+                       f"{a[2]:.3f} |")
+    out += ["", "| cells | n | rho(return, KL ratio) [95% CI] | rho(return, EV gap) [95% CI] | "
+            "abs(rho_KL) - abs(rho_EV) [95% CI] | verdict |", "|---|---|---|---|---|---|"]
+    for name, clips in (("joint", ("joint",)), ("apart", ("apart",)), ("pooled", ("joint", "apart"))):
+        sel = np.array([c[3:] for c in cells if c[2] in clips], dtype=float)
+        point, lo, hi = spearman_ci(*sel.T)
+        words = []
+        words += ["the KL ratio tracks the return"] if lo[0] > 0 else []
+        words += ["the EV gap tracks the return"] if hi[1] < 0 else []
+        words += ["the KL ratio tracks it better"] if lo[2] > 0 else ["the EV gap tracks it better"] if hi[2] < 0 \
+            else []
+        out.append(f"| {name} | {len(sel)} | " + " | ".join(f"{point[i]:.2f} [{lo[i]:.2f}, {hi[i]:.2f}]"
+                                                             for i in range(3)) +
+                   f" | {'; '.join(words) or 'neither is shown to track the return'} |")
+    return out
+
+
+FRESH_SEEDS = study_args([]).fresh_seeds
+FRESH_RULES = (
+    "Rule (fixed before the runs): on HalfCheetah-v4, seeds "
+    f"{FRESH_SEEDS[0]}-{FRESH_SEEDS[-1]} (none of them seen before) of `ppo` (hjbppo.py's `--lambda-hjb 0`, through "
+    "the batched engine) and `sb3-ppo` (benchmarks/sb3_ppo.py), 999,424 steps each, the paper's settings; "
+    "P(ppo > sb3-ppo) on final return and on area under the curve with the anchor's verdict rule, on these "
+    f"{len(FRESH_SEEDS)} seeds alone (not pooled with seeds 1-10). What each outcome means: where the final-return "
+    "CI lies below 0.5 (SB3 higher) the 10-seed gap holds, the README says so and the piece that differs is searched "
+    "for one swap at a time; where it lies above 0.5, hjbppo's PPO is the higher one and the README says so; where "
+    "it holds 0.5, the 10-seed gap did not replicate on fresh seeds, and the README says so with both CIs.")
+
+
+def fresh_section(fresh, missing):
+    out = ["", "## The SB3 anchor on fresh seeds", "", FRESH_RULES, "",
+           "| task | metric | seeds | ppo [95% CI] | sb3-ppo [95% CI] | P(ppo > sb3-ppo) [95% CI] | verdict |",
+           "|---|---|---|---|---|---|---|"]
+    key = ("HalfCheetah-v4", "ppo"), ("HalfCheetah-v4", "sb3-ppo")
+    if all(k in fresh for k in key):
+        s = {k: [scores(r) for r in fresh[k]] for k in key}
+        n = min(len(v) for v in s.values())
+        for metric in ("final", "auc"):
+            x, y = (np.array([[g[metric]] for g in s[k]]) for k in key)
+            means = [bootstrap(v, lambda z: np.array([np.mean(z)])) for v in (x, y)]
+            p, (lo, hi) = poi(x, y)
+            out.append(f"| HalfCheetah-v4 | {metric} | {n} | " + " | ".join(
+                f"{m[0]:.1f} [{ci[0][0]:.1f}, {ci[1][0]:.1f}]" for m, ci in means) +
+                f" | {p:.2f} [{lo:.2f}, {hi:.2f}] | {verdict(lo, hi, n, names=ANCHOR, planned=len(FRESH_SEEDS))} |")
+    return out + missing_line("fresh-seed runs", missing)
+
+
 def missing_line(what, missing):
     """One line listing the unfinished runs, grouped by cell: 'Hopper-v4/ppo seeds 1 2 3'."""
     cells = {}
@@ -425,14 +615,21 @@ def main(argv=None):
     for name, fig in drawn.items():
         fig.savefig(os.path.join(figures, name), dpi=110)
         plt.close(fig)
-    summary = "\n".join(table(runs, missing) + lambda_section(runs, sweep, sweep_missing)) + "\n"
+    apart, apart_missing = load_arm(args.results, "clip-apart")
+    fresh, fresh_missing = load_arm(args.results, "sb3-fresh")
+    joint = {k: [scores(r) for r in v] for k, v in runs.items()}
+    summary = "\n".join(table(runs, missing) + lambda_section(runs, sweep, sweep_missing) + clip_apart_section(
+        joint, {k: [scores(r) for r in v] for k, v in apart.items()}, apart_missing) + fresh_section(
+        fresh, fresh_missing)) + "\n"
     with open(os.path.join(args.results, "summary.md"), "w") as f:
         f.write(summary)
     print(summary)
     done = [sum(len(v) for k, v in runs.items() if (k[1] == "sb3-ppo") == anchor) for anchor in (False, True)]
     left = [sum((m[1] == "sb3-ppo") == anchor for m in missing) for anchor in (False, True)]
     print(f"figures in {figures}; finished (unfinished) runs: study {done[0]} ({left[0]}), SB3 anchor {done[1]} "
-          f"({left[1]}), lambda {sum(map(len, sweep.values()))} ({len(sweep_missing)})")
+          f"({left[1]}), lambda {sum(map(len, sweep.values()))} ({len(sweep_missing)}), clip-apart "
+          f"{sum(map(len, apart.values()))} ({len(apart_missing)}), sb3-fresh {sum(map(len, fresh.values()))} "
+          f"({len(fresh_missing)})")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Does SB3's PPO dip early on Reacher-v4 more often than hjbppo's PPO, and does HJBPPO dip less? Fresh seeds.
 
     python benchmarks/replicate.py --tasks Reacher-v4 --variants ppo hjbppo sb3-ppo --seeds $(seq 8 27) \
-        --total-timesteps 81920 --results results/reacher-dip
+        --total-timesteps 81920 --results results/reacher-dip --lambda-tasks --arms
     python benchmarks/reacher_dip.py results/reacher-dip
 
 In the study (and in side runs at seeds 1-7) SB3's Reacher return often falls from about -50 back to -65 in

@@ -8,7 +8,10 @@ Variants: ppo (--lambda-hjb 0), hjbppo (Table 2 lambda, eq. (6) as printed), hjb
 on --sb3-tasks, as an anchor for "--lambda-hjb 0 is the paper's PPO").
 After the study's runs come the lambda-sensitivity runs: both HJBPPO forms on --lambda-tasks with lambda = Table 2's
 times each of --lambda-factors, seeds --lambda-seeds, in results/lambda/<task>/<variant>/lambda<value>/seed<k>/
-(by default those of the three in --tasks; `--lambda-tasks` with no task skips them).
+(by default those of the three in --tasks; `--lambda-tasks` with no task skips them). Then the --arms, each in
+results/<arm>/<task>/<variant>/seed<k>/: sb3-fresh, ppo and sb3-ppo on HalfCheetah-v4 (if in --tasks) at seeds
+--fresh-seeds; clip-apart, the study's tasks, variants and seeds trained with --clip-grad apart (`--arms` with no arm
+skips them).
 
 Engines: `--engine batched` (the default) trains the seeds of one (task, variant) together, in batches of up to
 --batch-seeds, through benchmarks/batched.py (seed k of a batch equals `hjbppo.py --seed k` up to float rounding);
@@ -43,6 +46,8 @@ VARIANT_FLAGS = {"ppo": ["--lambda-hjb", "0"], "hjbppo": [], "hjbppo-consistent"
 VARIANTS = (*VARIANT_FLAGS, "sb3-ppo")
 SB3_TASKS = ("HalfCheetah-v4", "Reacher-v4")
 LAMBDA_TASKS = ("HalfCheetah-v4", "Reacher-v4", "Hopper-v4")  # one per claim group with a large Table 2 lambda
+ARMS = {"sb3-fresh": {"tasks": ("HalfCheetah-v4",), "variants": ("ppo", "sb3-ppo"), "flags": []},  # the anchor, anew
+        "clip-apart": {"tasks": TASKS, "variants": tuple(VARIANT_FLAGS), "flags": ["--clip-grad", "apart"]}}
 
 
 def parse_args(argv=None):
@@ -58,6 +63,8 @@ def parse_args(argv=None):
     p.add_argument("--lambda-factors", nargs="+", type=float, default=[0.01, 0.1, 10.0],
                    help="lambda-sensitivity runs: multiples of Table 2's lambda")
     p.add_argument("--lambda-seeds", nargs="+", type=int, default=list(range(1, 6)))
+    p.add_argument("--arms", nargs="*", default=list(ARMS), choices=ARMS, help="arms after the lambda runs")
+    p.add_argument("--fresh-seeds", nargs="+", type=int, default=list(range(21, 41)), help="the sb3-fresh arm's seeds")
     p.add_argument("--results", default="results", help="where the runs go (relative: to the current directory)")
     p.add_argument("--checkpoint-every", type=int, default=10, help="updates between checkpoints")
     p.add_argument("--engine", choices=("batched", "hjbppo"), default="batched", help="batched: benchmarks/batched.py")
@@ -91,59 +98,72 @@ def lambdas(args):
             for variant in ("hjbppo", "hjbppo-consistent") for f in args.lambda_factors]
 
 
+def arm_cells(args, arm):
+    """The (task, variant, None, arm) cells of an arm: its tasks and variants that --tasks and --variants name."""
+    spec = ARMS[arm]
+    return [(task, variant, None, arm) for task in args.tasks if task in spec["tasks"] for variant in args.variants
+            if variant in spec["variants"]]
+
+
 def grid(args):
-    """The jobs, as (task, variant, seeds, lambda); lambda None: Table 2's (or 0 for ppo). One seed each (seed-major
-    order, so that a partial sweep covers every (task, variant) with its first seeds), except with --engine batched,
-    where each cell's seeds form near-equal batches of at most --batch-seeds, fixed by the seeds alone; a batch lists
-    only its unfinished seeds (those without eval.json), so what is done is never redone. The study's jobs come
-    first, then the lambda-sensitivity ones."""
-    cells = [(task, variant, None) for task in args.tasks for variant in args.variants
+    """The jobs, as (task, variant, seeds, lambda, arm); lambda None: Table 2's (or 0 for ppo); arm None: the study
+    or the lambda runs. One seed each (seed-major order, so that a partial sweep covers every (task, variant) with its
+    first seeds), except with --engine batched, where each cell's seeds form near-equal batches of at most
+    --batch-seeds, fixed by the seeds alone, each cell's first batch first; a batch lists only its unfinished seeds
+    (those without eval.json), so what is done is never redone. The study's jobs come first, then the
+    lambda-sensitivity ones, then each arm's."""
+    cells = [(task, variant, None, None) for task in args.tasks for variant in args.variants
              if variant != "sb3-ppo" or task in args.sb3_tasks]
-    return jobs_of(cells, args.seeds, args) + jobs_of(lambdas(args), args.lambda_seeds, args)
+    jobs = jobs_of(cells, args.seeds, args) + jobs_of([(*c, None) for c in lambdas(args)], args.lambda_seeds, args)
+    for arm in args.arms:
+        jobs += jobs_of(arm_cells(args, arm), args.fresh_seeds if arm == "sb3-fresh" else args.seeds, args)
+    return jobs
 
 
 def jobs_of(cells, seeds, args):
     if args.engine == "hjbppo":
-        return [(task, variant, [seed], lam) for seed in seeds for task, variant, lam in cells]
+        return [(task, variant, [seed], lam, arm) for seed in seeds for task, variant, lam, arm in cells]
     jobs = []
     n = -(-len(seeds) // args.batch_seeds)  # batches per cell; each cell's first batch comes first
     for i in range(n):
-        for task, variant, lam in (c for c in cells if c[1] != "sb3-ppo"):
+        for task, variant, lam, arm in (c for c in cells if c[1] != "sb3-ppo"):
             chunk = seeds[i * len(seeds) // n:(i + 1) * len(seeds) // n]
-            todo = [s for s in chunk if not finished(args.results, task, variant, s, lam)]
-            jobs += [(task, variant, todo if todo else chunk, lam)]
-    return jobs + [(task, variant, [seed], lam) for seed in seeds for task, variant, lam in cells if variant == "sb3-ppo"]
+            todo = [s for s in chunk if not finished(args.results, task, variant, s, lam, arm)]
+            jobs += [(task, variant, todo if todo else chunk, lam, arm)]
+    return jobs + [(task, variant, [seed], lam, arm) for seed in seeds for task, variant, lam, arm in cells
+                   if variant == "sb3-ppo"]
 
 
-def finished(results, task, variant, seed, lam=None):
-    return os.path.exists(os.path.join(run_dir_of(results, task, variant, seed, lam), "eval.json"))
+def finished(results, task, variant, seed, lam=None, arm=None):
+    return os.path.exists(os.path.join(run_dir_of(results, task, variant, seed, lam, arm), "eval.json"))
 
 
-def run_dir_of(results, task, variant, seed, lam=None):
+def run_dir_of(results, task, variant, seed, lam=None, arm=None):
     cell = (task, variant) if lam is None else ("lambda", task, variant, f"lambda{lam:g}")
-    return os.path.join(results, *cell, f"seed{seed}")
+    return os.path.join(results, *(() if arm is None else (arm,)), *cell, f"seed{seed}")
 
 
-def run_one(task, variant, seeds, lam, total_timesteps, results, checkpoint_every=10, engine="batched", stop=None):
+def run_one(task, variant, seeds, lam, arm, total_timesteps, results, checkpoint_every=10, engine="batched",
+            stop=None):
     """Finish one job (skip, resume or start it); return (status, seconds, last line). Runs on a worker or a node.
     stop: the local launcher's STOP, which passes its signals on (so its jobs get sessions of their own); None on a
     SLURM node, where SLURM signals the job's processes itself."""
     own_session, stop = stop is not None, stop or stop_state()
-    if all(finished(results, task, variant, s, lam) for s in seeds):
+    if all(finished(results, task, variant, s, lam, arm) for s in seeds):
         return "skipped", 0.0, "already finished"
     if stop["signal"]:
         return "not started", 0.0, "the sweep is stopping"
-    with claimed(results, task, variant, seeds, lam) as locks:
+    with claimed(results, task, variant, seeds, lam, arm) as locks:
         if locks is None:
             return "busy", 0.0, (f"another process trains it (left by a killed sweep? its output: "
-                                 f"{os.path.dirname(job_path(results, task, variant, seeds, lam, ''))}/); "
+                                 f"{os.path.dirname(job_path(results, task, variant, seeds, lam, arm, ''))}/); "
                                  "rerun once it has ended")
-        if all(finished(results, task, variant, s, lam) for s in seeds):  # it ended since the check above
+        if all(finished(results, task, variant, s, lam, arm) for s in seeds):  # it ended since the check above
             return "skipped", 0.0, "already finished"
-        cmd = command(task, variant, seeds, lam, total_timesteps, results, checkpoint_every, engine)
+        cmd = command(task, variant, seeds, lam, arm, total_timesteps, results, checkpoint_every, engine)
         t0 = time.time()
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
-        log_path = job_path(results, task, variant, seeds, lam, ".log")
+        log_path = job_path(results, task, variant, seeds, lam, arm, ".log")
         with open(log_path, "a") as log, stop["lock"]:  # a signal between the check and the start would miss it
             if stop["signal"]:
                 return "not started", 0.0, "the sweep is stopping"
@@ -157,7 +177,7 @@ def run_one(task, variant, seeds, lam, total_timesteps, results, checkpoint_ever
     with open(log_path) as log:
         log.seek(start)
         lines = log.read().strip().splitlines() or ["(no output)"]
-    if proc.returncode == 0 and all(finished(results, task, variant, s, lam) for s in seeds):
+    if proc.returncode == 0 and all(finished(results, task, variant, s, lam, arm) for s in seeds):
         return "done", time.time() - t0, lines[-1]
     if stop["signal"] and proc.returncode in (128 + signal.SIGINT, 128 + signal.SIGTERM):
         return "stopped", time.time() - t0, lines[-1]
@@ -173,13 +193,13 @@ STOP = stop_state()  # the local launcher's
 
 
 @contextlib.contextmanager
-def claimed(results, task, variant, seeds, lam):
+def claimed(results, task, variant, seeds, lam, arm):
     """Exclusive locks on the job's runs (None where another process holds one). Their open files pass to the job's
     process, so a lock lasts as long as the run's process does, even where the sweep is killed."""
     with contextlib.ExitStack() as stack:
         locks = []
         for seed in seeds:
-            locks.append(stack.enter_context(open(job_path(results, task, variant, [seed], lam, ".lock"), "a")))
+            locks.append(stack.enter_context(open(job_path(results, task, variant, [seed], lam, arm, ".lock"), "a")))
             try:
                 fcntl.flock(locks[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -188,23 +208,24 @@ def claimed(results, task, variant, seeds, lam):
         yield locks
 
 
-def job_path(results, task, variant, seeds, lam, suffix):
+def job_path(results, task, variant, seeds, lam, arm, suffix):
     """results/.jobs/<cell>/seeds<k-...>.<suffix>: a job's log (its process's output, appended) or a run's lock."""
-    cell = os.path.relpath(os.path.dirname(run_dir_of(results, task, variant, seeds[0], lam)), results)
+    cell = os.path.relpath(os.path.dirname(run_dir_of(results, task, variant, seeds[0], lam, arm)), results)
     path = os.path.join(results, ".jobs", cell, f"seeds{'-'.join(map(str, seeds))}{suffix}")
     os.makedirs(os.path.dirname(path), exist_ok=True)
     return path
 
 
-def command(task, variant, seeds, lam, total_timesteps, results, checkpoint_every, engine):
+def command(task, variant, seeds, lam, arm, total_timesteps, results, checkpoint_every, engine):
     """The job's command line; a run killed before its first checkpoint is deleted here, to start over."""
-    run_dir = run_dir_of(results, task, variant, seeds[0], lam)
+    run_dir = run_dir_of(results, task, variant, seeds[0], lam, arm)
     flags = VARIANT_FLAGS.get(variant, []) + ([] if lam is None else ["--lambda-hjb", f"{lam:g}"])
+    flags += [] if arm is None or variant == "sb3-ppo" else ARMS[arm]["flags"]
     if variant != "sb3-ppo" and engine == "batched":
         cell = os.path.dirname(run_dir)
         if not os.path.exists(batched_checkpoint(cell, seeds)):
             for s in seeds:
-                shutil.rmtree(run_dir_of(results, task, variant, s, lam), ignore_errors=True)
+                shutil.rmtree(run_dir_of(results, task, variant, s, lam, arm), ignore_errors=True)
         return [os.path.join(HERE, "batched.py"), "--seeds", *map(str, seeds), "--run-dir", cell, "--env-id", task,
                 *flags, "--total-timesteps", str(total_timesteps), "--torch-threads", "1",
                 "--checkpoint-every", str(checkpoint_every)]
@@ -230,8 +251,9 @@ def batched_checkpoint(cell, seeds):
     return batched.checkpoint_path(cell, seeds)
 
 
-def job_name(task, variant, seeds, lam=None):
+def job_name(task, variant, seeds, lam=None, arm=None):
     cell = f"{task}/{variant}" if lam is None else f"lambda/{task}/{variant}/lambda{lam:g}"
+    cell = cell if arm is None else f"{arm}/{cell}"
     return f"{cell}/seed{seeds[0]}" if len(seeds) == 1 else f"{cell}/seeds {' '.join(map(str, seeds))}"
 
 
@@ -287,10 +309,10 @@ def run_slurm(runs, args):
     executor.update_parameters(timeout_min=args.time_min, cpus_per_task=args.cpus_per_run, mem_gb=args.mem_gb,
                                slurm_array_parallelism=args.array_parallelism, name="hjbppo-replicate",
                                **({"slurm_partition": args.partition} if args.partition else {}))
-    tasks, variants, seeds, lams = zip(*runs)
+    tasks, variants, seeds, lams, arms = zip(*runs)
     n = len(runs)
-    jobs = executor.map_array(run_one, tasks, variants, seeds, lams, [args.total_timesteps] * n, [args.results] * n,
-                              [args.checkpoint_every] * n, [args.engine] * n)
+    jobs = executor.map_array(run_one, tasks, variants, seeds, lams, arms, [args.total_timesteps] * n,
+                              [args.results] * n, [args.checkpoint_every] * n, [args.engine] * n)
     print(f"submitted {n} runs as SLURM job array {jobs[0].job_id.split('_')[0]}", flush=True)
 
     def finished():

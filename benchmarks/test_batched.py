@@ -39,7 +39,8 @@ def assert_logs_close(ours, theirs, rtol):
 
 
 @pytest.mark.parametrize("flags,seeds", [(["--lambda-hjb", "1"], ["1", "2", "3"]),
-                                         (["--hjb-form", "consistent"], ["4"])])
+                                         (["--hjb-form", "consistent"], ["4"]),
+                                         (["--lambda-hjb", "1", "--clip-grad", "apart"], ["2", "5"])])
 def test_batch_logs_equal_separate_hjbppo_runs_on_reacher(tmp_path, flags, seeds):
     """Whole processes, two iterations: Reacher's 50-step episodes keep a 1e-7 rounding difference at ~1e-5."""
     common = ["--env-id", "Reacher-v4", *flags, "--total-timesteps", "4096", "--eval-episodes", "2"]

@@ -21,7 +21,7 @@ import plot  # noqa: E402
 import reacher_dip  # noqa: E402
 
 TINY = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--seeds", "1", "--total-timesteps", "2048",
-        "--lambda-tasks"]
+        "--lambda-tasks", "--arms"]
 TIMING = {"sps", "rollout_s", "update_s"}
 
 
@@ -86,7 +86,7 @@ def killed_then_rerun(tmp_path, variants, **extra):
     """Start a sweep of `variants` on Reacher-v4 (8 updates, a checkpoint every 2), SIGKILL it and its runs once each
     has logged 4 updates, rerun it; return its progress.csv paths and the config.json mtimes before the rerun."""
     argv = ["--tasks", "Reacher-v4", "--variants", *variants, "--sb3-tasks", "Reacher-v4", "--seeds", "1",
-            "--lambda-tasks", "--total-timesteps", "17000", "--checkpoint-every", "2", "--results", str(tmp_path),
+            "--lambda-tasks", "--arms", "--total-timesteps", "17000", "--checkpoint-every", "2", "--results", str(tmp_path),
             "--workers", str(len(variants))]
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "replicate.py"), *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
@@ -126,7 +126,7 @@ def test_killed_sb3_run_resumes_from_its_checkpoint(tmp_path):
 
 def test_ctrl_c_checkpoints_the_running_job_and_starts_no_other(tmp_path):
     argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--sb3-tasks", "--seeds", "1", "--lambda-tasks",
-            "--total-timesteps", "17000", "--checkpoint-every", "100", "--results", str(tmp_path), "--workers", "1"]
+            "--arms", "--total-timesteps", "17000", "--checkpoint-every", "100", "--results", str(tmp_path), "--workers", "1"]
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "replicate.py"), *argv], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)  # as a terminal's foreground job
     progress = tmp_path / "Reacher-v4" / "ppo" / "seed1" / "progress.csv"
@@ -169,7 +169,7 @@ def test_sb3_run_checkpoints_the_update_it_is_in_on_sigint(tmp_path):
 
 def test_a_run_that_outlives_a_killed_sweep_finishes_and_is_not_trained_twice(tmp_path):
     argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "--sb3-tasks", "--seeds", "1", "--lambda-tasks",
-            "--total-timesteps", "61440", "--checkpoint-every", "2", "--results", str(tmp_path), "--workers", "1"]
+            "--arms", "--total-timesteps", "61440", "--checkpoint-every", "2", "--results", str(tmp_path), "--workers", "1"]
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "replicate.py"), *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     run = tmp_path / "Reacher-v4" / "ppo" / "seed1"
@@ -223,10 +223,10 @@ def test_probability_of_improvement_and_verdicts():
     assert plot.poi(y + 100, y)[1][0] > 0.5 and plot.poi(y - 100, y)[1][1] < 0.5  # disjoint samples
     assert plot.verdict(0.6, 0.9, 10) == "supported" and plot.verdict(0.1, 0.4, 10) == "contradicted"
     assert plot.verdict(0.3, 0.8, 10) == "inconclusive at 10 seeds"
-    assert plot.verdict(0.3, 0.8, 10, anchor=True) == "indistinguishable at 10 seeds"
+    assert plot.verdict(0.3, 0.8, 10, names=plot.ANCHOR) == "indistinguishable at 10 seeds"
     assert plot.verdict(0.0, 0.0, 1) == "too few seeds (1) for a verdict"
     assert plot.verdict(0.0, 0.4, 3) == "contradicted (interim: 3 of 10 seeds)"
-    assert plot.verdict(0.6, 1.0, 4, anchor=True) == "hjbppo's PPO higher (interim: 4 of 10 seeds)"
+    assert plot.verdict(0.6, 1.0, 4, names=plot.ANCHOR) == "hjbppo's PPO higher (interim: 4 of 10 seeds)"
     assert plot.verdict(0.3, 0.8, 3) == "inconclusive at 3 seeds"
     assert plot.verdict(0.0, 0.4, 5, planned=5) == "contradicted"  # the lambda runs plan 5 seeds, not 10
     assert plot.verdict(0.0, 0.4, 4, planned=5) == "contradicted (interim: 4 of 5 seeds)"
@@ -280,7 +280,7 @@ def synthetic_run(steps, returns, last_step, seed=1):
     return {"seed": seed, "eval": 0.0, "episodes": {"global_step": np.asarray(steps, float),
                                                     "episodic_return": np.asarray(returns, float)},
             "progress": {"global_step": np.array([last_step], float), "episodic_return": np.array([returns[0]], float),
-                         "approx_kl": np.array([0.01])}}
+                         "approx_kl": np.array([0.01]), "explained_variance": np.array([0.9])}}
 
 
 def test_final_return_counts_only_the_episodes_of_the_last_100k_steps():
@@ -334,7 +334,7 @@ def test_reward_figure_draws_the_seed_means_of_the_csvs(local_results):
 
 def test_lambda_runs_go_to_their_own_cells_and_into_the_summary(tmp_path):
     argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "--seeds", "1", "--lambda-seeds", "1", "--lambda-factors",
-            "0.1", "--total-timesteps", "4096", "--results", str(tmp_path)]  # 2 updates, 81 episodes: final != auc
+            "0.1", "--total-timesteps", "4096", "--results", str(tmp_path), "--arms"]  # 2 updates, 81 episodes: final != auc
     proc = sweep(*argv, timeout=600)
     assert proc.returncode == 0 and "3/3 jobs complete" in proc.stdout, proc.stdout + proc.stderr
     for variant in ("hjbppo", "hjbppo-consistent"):
@@ -378,3 +378,51 @@ def test_actor_share_is_what_the_joint_clip_leaves_the_actor():
         assert results[-1]["clipped_actor_rms"] == pytest.approx(actor().pow(2).mean().sqrt().item(), rel=1e-5)
     assert torch.equal(actor_grads[0], actor_grads[1]) and torch.equal(actor_grads[0], actor_grads[2])
     assert results[0]["grad_critic"] != results[1]["grad_critic"] != results[2]["grad_critic"]
+
+
+def synthetic_scores(rng, shift, seeds=4):
+    """{(task, variant): [scores]} for every study cell, random but fixed: shift[variant] moves its returns."""
+    return {(t, v): [{"seed": k, "final": 10.0 + shift.get(v, 0.0) + rng.normal(), "auc": 5.0 + rng.normal(),
+                      "init": rng.normal(), "kl": rng.uniform(0.01, 0.05), "ev": rng.uniform(0.5, 1.0)}
+                     for k in range(1, seeds + 1)] for t in plot.TASKS for v in plot.VARIANTS[:3]}
+
+
+def test_clip_apart_deficit_and_mechanism_by_hand(monkeypatch):
+    from scipy.stats import spearmanr, trim_mean
+    monkeypatch.setattr(plot, "REPS", 50)  # the point estimates are checked; the CIs' width does not matter here
+    rng = np.random.default_rng(3)
+    joint = synthetic_scores(rng, {"hjbppo": -4.0, "hjbppo-consistent": -6.0})
+    apart = synthetic_scores(rng, {"ppo": 5.0, "hjbppo": -1.0, "hjbppo-consistent": -5.0})
+    out = "\n".join(plot.clip_apart_section(joint, apart, []))
+    init = {t: np.mean([g["init"] for v in plot.VARIANTS[:3] for g in joint[t, v]]) for t in plot.TASKS}
+    ppo = {t: np.mean([g["final"] for g in joint[t, "ppo"]]) for t in plot.TASKS}
+
+    def iqm(arm, v):  # the interquartile mean of all seeds x tasks of normalised final scores
+        return trim_mean([(g["final"] - init[t]) / (ppo[t] - init[t]) for t in plot.TASKS for g in arm[t, v]], 0.25)
+    for x in ("hjbppo", "hjbppo-consistent"):
+        d_joint, d_apart = iqm(joint, "ppo") - iqm(joint, x), iqm(apart, "ppo") - iqm(apart, x)
+        row = re.search(rf"\n\| {x} \| ([-\d.]+) \[.*?\] \| ([-\d.]+) \[.*?\] \| ([-\d.]+) \[.*?\] \| ([-\d.]+) \[", out)
+        assert [float(g) for g in row.groups()] == pytest.approx(
+            [d_joint, d_apart, d_joint - d_apart, (d_joint - d_apart) / d_joint], abs=6e-4)
+    cells = []  # (return, KL ratio, EV gap) per (task, form) of the joint clip, by a slow loop
+    for t in plot.TASKS:
+        mean = {(v, k): np.mean([g[k] for g in joint[t, v]]) for v in plot.VARIANTS[:3] for k in ("final", "kl", "ev")}
+        for x in ("hjbppo", "hjbppo-consistent"):
+            cells.append(((mean[x, "final"] - init[t]) / (mean["ppo", "final"] - init[t]),
+                          mean[x, "kl"] / mean["ppo", "kl"], mean["ppo", "ev"] - mean[x, "ev"]))
+    ret, kl, ev = np.array(cells).T
+    row = re.search(r"\n\| joint \| 20 \| ([-\d.]+) \[.*?\] \| ([-\d.]+) \[", out)
+    assert [float(g) for g in row.groups()] == pytest.approx([spearmanr(ret, kl)[0], spearmanr(ret, ev)[0]], abs=6e-3)
+    assert re.search(r"\| Hopper-v4 \| final \| ppo-apart > ppo-joint \| [\d.]+ \[[\d.]+, [\d.]+\] \| apart higher", out)
+    assert "| hjbppo-consistent-apart > hjbppo-consistent-joint | final |" in out  # across tasks, each variant
+
+
+def test_fresh_anchor_rows_are_the_two_arms_probability_of_improvement():
+    fresh = {}
+    for variant, base in (("ppo", 1400.0), ("sb3-ppo", 1500.0)):
+        fresh["HalfCheetah-v4", variant] = [synthetic_run([1000, 999_000], [base + k, base + 2 * k], 999_424, seed=k)
+                                            for k in range(21, 41)]
+    out = "\n".join(plot.fresh_section(fresh, []))
+    row = next(line for line in out.splitlines() if line.startswith("| HalfCheetah-v4 | final | 20 |"))
+    assert "| 0.00 [0.00, 0.00] | SB3 higher |" in row  # every fresh sb3 seed ends above every ppo seed
+    assert "| 1461.0 [" in row and "| 1561.0 [" in row  # the last-100k episodes: base + 2k, k = 21..40, mean 61
