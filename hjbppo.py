@@ -175,14 +175,14 @@ def train(args):
     """Algorithm 1: alternate a rollout (line 3), advantages (line 4) and an update (lines 5-9)."""
     torch.set_num_threads(args.torch_threads)
     envs = make_envs(args)  # validates env id and spaces before anything is written
-    dt = args.dt or getattr(envs.env.envs[0].unwrapped, "dt", None)  # HJBPPO: the time step of eq. (6)
+    dt = args.dt or getattr(envs["envs"][0].unwrapped, "dt", None)  # HJBPPO: the time step of eq. (6)
     args.dt = float(dt) if dt else fail(f"{args.env_id} has no env.unwrapped.dt; pass its time step with --dt")  # HJBPPO
-    T, N, act_dim = args.num_steps, args.num_envs, envs.single_action_space.shape[0]
+    T, N, act_dim = args.num_steps, args.num_envs, envs["envs"][0].action_space.shape[0]
     random.seed(args.seed), np.random.seed(args.seed), torch.manual_seed(args.seed)  # a resume restores them
-    agent = Agent(envs.single_observation_space.shape[0], act_dim, args.norm_obs).to(args.device)
+    agent = Agent(envs["envs"][0].observation_space.shape[0], act_dim, args.norm_obs).to(args.device)
     optimizer = make_optimizer(agent, args)
     run = open_run(args, envs, agent, optimizer)  # run["stop"] is set by the first SIGINT/SIGTERM
-    obs, _ = envs.reset(seed=args.seed + run["global_step"])  # a resumed run starts fresh episodes
+    obs = reset_envs(envs, args.seed + run["global_step"])  # a resumed run starts fresh episodes
     with write_errors_in_one_line(run):  # a full disk: one line, the last checkpoint intact
         while run["update"] < run["num_updates"] and not run["stop"].is_set():
             for group, lr in zip(optimizer.param_groups, (args.learning_rate, args.critic_learning_rate)):
@@ -219,7 +219,7 @@ def collect_rollout(envs, agent, obs, eps, stop=None):
     next_obs the real x_{t+1}; None if `stop` got set), the next obs, and each ended episode's (step, return, length)."""
     T, N, act_dim = eps.shape
     noise = (agent.actor_logstd.exp() * eps).detach().cpu().numpy()
-    policy_mean, low, high = numpy_policy_mean(agent), envs.single_action_space.low, envs.single_action_space.high
+    policy_mean, space = numpy_policy_mean(agent), envs["envs"][0].action_space
     ro = {"obs": np.zeros((T, N, obs.shape[-1]), np.float32), "next_obs": np.zeros((T, N, obs.shape[-1]), np.float32),
           "actions": np.zeros((T, N, act_dim), np.float32), "rewards": np.zeros((T, N), np.float32),
           "terminations": np.zeros((T, N), bool), "truncations": np.zeros((T, N), bool)}
@@ -227,10 +227,9 @@ def collect_rollout(envs, agent, obs, eps, stop=None):
     for t in range(T):
         ro["obs"][t] = obs
         ro["actions"][t] = policy_mean(ro["obs"][t]) + noise[t]  # stored unclipped; env gets it clipped
-        obs, ro["next_obs"][t], ro["rewards"][t], ro["terminations"][t], ro["truncations"][t], info = step_envs(
-            envs, np.clip(ro["actions"][t], low, high))
-        for i in np.flatnonzero(ro["terminations"][t] | ro["truncations"][t]):  # RecordEpisodeStatistics' tally
-            episodes.append(((t + 1) * N, float(info["episode"]["r"][i]), int(info["episode"]["l"][i])))
+        obs, ro["next_obs"][t], ro["rewards"][t], ro["terminations"][t], ro["truncations"][t], ended = step_envs(
+            envs, np.clip(ro["actions"][t], space.low, space.high))
+        episodes += [((t + 1) * N, episodic_return, length) for episodic_return, length in ended]
         if stop is not None and stop.is_set():
             return None, obs, episodes
     return ro, obs, episodes
@@ -415,20 +414,35 @@ def make_env(env_id, **kwargs):
     return gym.wrappers.FlattenObservation(env) if len(env.observation_space.shape) != 1 else env
 
 
-def make_envs(args):  # SAME_STEP autoreset: step() returns the reset obs, and the true final obs x_{t+1} is in info
-    envs = gym.vector.SyncVectorEnv([lambda: make_env(args.env_id)] * args.num_envs,
-                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    return gym.wrappers.vector.RecordEpisodeStatistics(envs)
+def make_envs(args):  # the envs and each one's running episode return and length (see step_envs)
+    return {"envs": [make_env(args.env_id) for _ in range(args.num_envs)], "returns": np.zeros(args.num_envs),
+            "lengths": np.zeros(args.num_envs, dtype=int)}
+
+
+def reset_envs(envs, seed):  # as SyncVectorEnv.reset(seed=seed): env i is seeded with seed + i
+    envs["returns"][:], envs["lengths"][:] = 0.0, 0
+    return np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs["envs"])])
 
 
 def step_envs(envs, actions):
-    """Returns (obs to act on next, the real x_{t+1}, rewards, terminated, truncated, info). At an episode's end x_{t+1}
-    is info["final_obs"], not the reset obs, which in GAE or eq. (6) would be a jump the dynamics never made."""
-    obs, rewards, terminated, truncated, info = envs.step(actions)
-    next_obs = obs.copy() if (terminated | truncated).any() else obs
-    for i in np.flatnonzero(terminated | truncated):
-        next_obs[i] = info["final_obs"][i]
-    return obs, next_obs, rewards, terminated, truncated, info
+    """Speed trick for gym.vector.SyncVectorEnv (SAME_STEP autoreset) inside gym.wrappers.vector.RecordEpisodeStatistics,
+    whose bookkeeping costs as much as MuJoCo's step: each env steps directly, and one whose episode ends reports its
+    return and length and resets. Returns (obs to act on next, the real x_{t+1}, rewards, terminated, truncated, the
+    ended episodes' (return, length) in env order). At an episode's end x_{t+1} is the final obs, not the reset obs,
+    which in GAE or eq. (6) would be a jump the dynamics never made."""
+    n = len(envs["envs"])
+    obs, next_obs, rewards = [None] * n, [None] * n, np.zeros(n)
+    terminated, truncated, ended = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), []
+    for i, env in enumerate(envs["envs"]):
+        next_obs[i], rewards[i], terminated[i], truncated[i], _ = env.step(actions[i])
+        obs[i] = next_obs[i]
+        envs["returns"][i] += rewards[i]
+        envs["lengths"][i] += 1
+        if terminated[i] or truncated[i]:
+            ended.append((float(envs["returns"][i]), int(envs["lengths"][i])))
+            envs["returns"][i], envs["lengths"][i] = 0.0, 0
+            obs[i], _ = env.reset()
+    return np.stack(obs), np.stack(next_obs), rewards, terminated, truncated, ended
 
 
 def make_optimizer(agent, args):  # speed trick for Adam([actor at alpha_1, critic at alpha_2], eps=1e-5)
@@ -621,12 +635,14 @@ def write_errors_in_one_line(run, again=None):  # a failed write: one line namin
 
 
 def close_files(run, after_error=False):
-    for f in filter(None, map(run.get, ("envs", "writer", "progress_file", "episodes_file"))):  # those opened yet
+    envs = run["envs"]["envs"] if run.get("envs") else []
+    for f in [*envs, *filter(None, map(run.get, ("writer", "progress_file", "episodes_file")))]:  # those opened yet
         with contextlib.suppress(*[OSError] * after_error):  # after a failed write, their buffers fail again
             f.close()
     if run.get("wandb"):  # uploads (or, offline, closes) the mirrored scalars
         run["wandb"].finish()
-    for signum, previous in zip((signal.SIGINT, signal.SIGTERM), run.get("previous_handlers", ())):
+    stopping = run.get("stop") is not None and run["stop"].is_set()  # our handler stays: a second signal exits 128+n
+    for signum, previous in zip((signal.SIGINT, signal.SIGTERM), () if stopping else run.get("previous_handlers", ())):
         signal.signal(signum, previous)
 
 

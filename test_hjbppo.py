@@ -401,7 +401,7 @@ def test_stored_next_obs_at_truncation_is_the_final_obs():
     args = hjbppo.parse_args(["--env-id", "Reacher-v4", "--num-envs", "2"])
     envs = hjbppo.make_envs(args)
     refs = [gym.make("Reacher-v4") for _ in range(2)]
-    obs, _ = envs.reset(seed=7)
+    obs = hjbppo.reset_envs(envs, 7)
     ref_obs = [r.reset(seed=7 + i)[0] for i, r in enumerate(refs)]
     np.testing.assert_allclose(obs, np.stack(ref_obs))
     rng = np.random.default_rng(0)
@@ -412,6 +412,69 @@ def test_stored_next_obs_at_truncation_is_the_final_obs():
         np.testing.assert_allclose(next_obs, ref_next)  # the real x_{t+1}, every step
     assert trunc.all() and not term.any()  # Reacher-v4 truncates at 50 steps
     assert not np.allclose(obs, next_obs)  # the returned obs is the next episode's reset obs
+
+
+def vector_envs(monkeypatch=None):
+    """Gymnasium's own vector stack, which hjbppo.make_envs / reset_envs / step_envs replace (SyncVectorEnv with
+    SAME_STEP autoreset inside RecordEpisodeStatistics), behind the same three functions: the reference for the
+    lean path. With monkeypatch, hjbppo (and so the batched engine) runs on it."""
+    def make(args):
+        vector = gym.vector.SyncVectorEnv([lambda: hjbppo.make_env(args.env_id)] * args.num_envs,
+                                          autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        return {"envs": vector.envs, "vector": gym.wrappers.vector.RecordEpisodeStatistics(vector)}
+
+    def step(envs, actions):
+        obs, rewards, terminated, truncated, info = envs["vector"].step(actions)
+        ended = np.flatnonzero(terminated | truncated)
+        next_obs = obs.copy()
+        for i in ended:
+            next_obs[i] = info["final_obs"][i]
+        return obs, next_obs, rewards, terminated, truncated, [
+            (float(info["episode"]["r"][i]), int(info["episode"]["l"][i])) for i in ended]
+    functions = {"make_envs": make, "reset_envs": lambda envs, seed: envs["vector"].reset(seed=seed)[0],
+                 "step_envs": step}
+    for name, f in functions.items() if monkeypatch else ():
+        monkeypatch.setattr(hjbppo, name, f)
+    return functions
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v4", "Reacher-v4"])
+def test_step_envs_is_gymnasiums_vector_env_with_episode_statistics(env_id):
+    """Random actions on 3 envs: the same obs, final obs, rewards, ends and episode statistics, bit for bit."""
+    args = hjbppo.parse_args(["--env-id", env_id, "--num-envs", "3", "--lambda-hjb", "0"])
+    ref = vector_envs()
+    lean, vector = hjbppo.make_envs(args), ref["make_envs"](args)
+    assert np.array_equal(hjbppo.reset_envs(lean, 5), ref["reset_envs"](vector, 5))
+    rng, ends = np.random.default_rng(1), 0
+    for t in range(300):
+        action = rng.uniform(-1, 1, size=(3, *lean["envs"][0].action_space.shape)).astype(np.float32)
+        got, want = hjbppo.step_envs(lean, action), ref["step_envs"](vector, action)
+        for name, a, b in zip(("obs", "next_obs", "rewards", "terminated", "truncated", "ended"), got, want):
+            assert np.array_equal(a, b) and np.asarray(a).dtype == np.asarray(b).dtype, (t, name)
+        ends += len(got[5])
+    assert ends >= 6  # several episode ends per env (Hopper terminates, Reacher truncates at 50 steps)
+
+
+@pytest.mark.parametrize("env_id,extra", [("Hopper-v4", []), ("Reacher-v4", ["--num-envs", "2"])])
+def test_a_run_on_the_lean_envs_is_the_run_on_gymnasiums_vector_envs(tmp_path, monkeypatch, env_id, extra):
+    """A fixed-seed run through hjbppo.step_envs and the same run through Gymnasium's vector stack write the same
+    progress.csv (timing aside), episodes.csv, eval.json and model.pt."""
+    argv = ["--env-id", env_id, *extra, "--num-steps", "512", "--total-timesteps", "2048", "--eval-episodes", "2",
+            "--run-dir", str(tmp_path)]
+    lean = hjbppo.train(hjbppo.parse_args([*argv, "--run-name", "lean"]))
+    with monkeypatch.context() as m:
+        vector_envs(m)
+        vector = hjbppo.train(hjbppo.parse_args([*argv, "--run-name", "vector"]))
+    assert_same_run(lean, vector)
+    assert len(read_csv(os.path.join(lean, "episodes.csv"))) >= 10
+
+
+def assert_same_run(a, b):
+    assert progress_without_timing(a) == progress_without_timing(b)
+    for name in ("episodes.csv", "eval.json"):
+        assert open_text(a, name) == open_text(b, name), name
+    models = [torch.load(os.path.join(d, "model.pt"), weights_only=True)["agent"] for d in (a, b)]
+    assert models[0].keys() == models[1].keys() and all(torch.equal(models[0][k], models[1][k]) for k in models[0])
 
 
 def test_defaults_are_table_1_and_lambda_is_table_2():
@@ -908,7 +971,7 @@ def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
     # here the rollout acts with the torch actor (SB3's arithmetic) and the numpy copy is checked against it below.
     fast_mean = hjbppo.numpy_policy_mean
     monkeypatch.setattr(hjbppo, "numpy_policy_mean", lambda a: lambda x: a.mean(torch.from_numpy(x)).detach().numpy())
-    obs, _ = envs.reset(seed=seed)
+    obs = hjbppo.reset_envs(envs, seed)
     rollout, _, episodes = hjbppo.collect_rollout(envs, agent, obs, eps)
     batch = hjbppo.compute_advantages(agent, rollout, args)
     with torch.no_grad():

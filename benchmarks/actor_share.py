@@ -26,14 +26,15 @@ def first_minibatch_gradients(env_id, variant, seed):
     """The agent, its .grad holding the first minibatch loss's gradient as update_networks takes it, and the args."""
     args = hjbppo.check_args(hjbppo.parse_args(["--env-id", env_id, "--seed", str(seed), *VARIANTS[variant]]))
     envs = hjbppo.make_envs(args)
-    args.dt = float(envs.env.envs[0].unwrapped.dt)
+    args.dt = float(envs["envs"][0].unwrapped.dt)
     torch.manual_seed(seed), np.random.seed(seed)  # as train(): the same initial networks and first noise
-    act_dim = envs.single_action_space.shape[0]
-    agent = hjbppo.Agent(envs.single_observation_space.shape[0], act_dim, args.norm_obs)
-    obs, _ = envs.reset(seed=seed)
+    act_dim = envs["envs"][0].action_space.shape[0]
+    agent = hjbppo.Agent(envs["envs"][0].observation_space.shape[0], act_dim, args.norm_obs)
+    obs = hjbppo.reset_envs(envs, seed)
     eps = torch.randn((args.num_steps, args.num_envs, act_dim))
     rollout, _, _ = hjbppo.collect_rollout(envs, agent, obs, eps)
-    envs.close()
+    for env in envs["envs"]:
+        env.close()
     batch = hjbppo.compute_advantages(agent, rollout, args)
     loss, _, _ = hjbppo.ppo_hjb_loss(agent, {k: v[:args.minibatch_size] for k, v in batch.items()}, args)
     loss.backward()

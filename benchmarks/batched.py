@@ -161,7 +161,7 @@ def collect_rollouts(envs, agent, obs, eps, stop=None):
     K, T, N, act_dim = eps.shape
     noise = (agent.actor_logstd.exp()[:, None, None] * eps).detach().cpu().numpy()
     policy_mean = agent.numpy_mean()
-    low, high = envs[0].single_action_space.low, envs[0].single_action_space.high
+    space = envs[0]["envs"][0].action_space
     ro = {"obs": np.zeros((T, K, N, obs.shape[-1]), np.float32), "next_obs": np.zeros((T, K, N, obs.shape[-1]),
           np.float32), "actions": np.zeros((T, K, N, act_dim), np.float32), "rewards": np.zeros((T, K, N), np.float32),
           "terminations": np.zeros((T, K, N), bool), "truncations": np.zeros((T, K, N), bool)}
@@ -171,9 +171,8 @@ def collect_rollouts(envs, agent, obs, eps, stop=None):
         ro["actions"][t] = policy_mean(ro["obs"][t]) + noise[:, t]
         for k, env in enumerate(envs):
             obs[k], ro["next_obs"][t, k], ro["rewards"][t, k], ro["terminations"][t, k], ro["truncations"][t, k], \
-                info = hjbppo.step_envs(env, np.clip(ro["actions"][t, k], low, high))
-            for i in np.flatnonzero(ro["terminations"][t, k] | ro["truncations"][t, k]):
-                episodes[k].append(((t + 1) * N, float(info["episode"]["r"][i]), int(info["episode"]["l"][i])))
+                ended = hjbppo.step_envs(env, np.clip(ro["actions"][t, k], space.low, space.high))
+            episodes[k] += [((t + 1) * N, episodic_return, length) for episodic_return, length in ended]
         if stop is not None and stop.is_set():
             return None, obs, episodes
     return ro, obs, episodes
@@ -231,12 +230,13 @@ def train(ours, seed_args):
     torch.set_num_threads(args.torch_threads)
     K, T, N = len(seed_args), args.num_steps, args.num_envs
     envs = [hjbppo.make_envs(a) for a in seed_args]
-    dt = args.dt or getattr(envs[0].env.envs[0].unwrapped, "dt", None)  # as hjbppo.train finds it
+    dt = args.dt or getattr(envs[0]["envs"][0].unwrapped, "dt", None)  # as hjbppo.train finds it
     if not dt:
         fail(f"{args.env_id} has no env.unwrapped.dt; pass its time step with --dt")
     for a in seed_args:
         a.dt = float(dt)
-    obs_dim, act_dim = envs[0].single_observation_space.shape[0], envs[0].single_action_space.shape[0]
+    first = envs[0]["envs"][0]
+    obs_dim, act_dim = first.observation_space.shape[0], first.action_space.shape[0]
     agents, generators = [], []
     for a in seed_args:  # hjbppo.train's draws: seed, then the Agent's initial weights, from the global stream
         torch.manual_seed(a.seed)
@@ -248,7 +248,7 @@ def train(ours, seed_args):
     optimizer = make_optimizer(agent, args)
     batch_run = open_batch(ours, seed_args, envs, agent, optimizer, generators)
     runs = batch_run["runs"]
-    obs = np.stack([e.reset(seed=a.seed + batch_run["global_step"])[0] for e, a in zip(envs, seed_args)])
+    obs = np.stack([hjbppo.reset_envs(e, a.seed + batch_run["global_step"]) for e, a in zip(envs, seed_args)])
     failed = batch_run["failed"]
     with write_errors_in_one_line(batch_run, ours):
         while batch_run["update"] < batch_run["num_updates"] and not batch_run["stop"].is_set():

@@ -23,15 +23,18 @@ ROOT = os.path.dirname(HERE)
 
 
 def worker_env(env_id, steps, seed):
-    """The ceiling: the same vector env as hjbppo, stepped with random actions."""
-    import gymnasium as gym
+    """The ceiling: hjbppo's envs (hjbppo.step_envs), stepped with random actions drawn up front."""
+    sys.path.insert(0, ROOT)
+    import hjbppo
 
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    envs.reset(seed=seed)
-    envs.action_space.seed(seed)
+    envs = hjbppo.make_envs(hjbppo.parse_args(["--env-id", env_id, "--lambda-hjb", "0"]))
+    hjbppo.reset_envs(envs, seed)
+    space = envs["envs"][0].action_space
+    space.seed(seed)
+    actions = [space.sample()[None] for _ in range(steps)]
     t0 = time.perf_counter()
-    for _ in range(steps):
-        envs.step(envs.action_space.sample())
+    for action in actions:
+        hjbppo.step_envs(envs, action)
     wall = time.perf_counter() - t0
     return {"wall_s": wall, "rollout_s": wall, "update_s": 0.0}
 

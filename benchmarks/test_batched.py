@@ -17,6 +17,7 @@ sys.path.insert(0, HERE)
 sys.path.insert(0, ROOT)
 import batched  # noqa: E402
 import hjbppo  # noqa: E402
+from test_hjbppo import assert_same_run, vector_envs  # noqa: E402
 
 TIMING = {"sps", "rollout_s", "update_s"}
 
@@ -95,9 +96,9 @@ def test_batched_iterations_equal_hjbppo_field_by_field_on_halfcheetah():
     for ref in refs:  # after stacking: hjbppo's optimizer makes its agent's parameters views
         ref["optimizer"] = hjbppo.make_optimizer(ref["agent"], args)
     envs = [hjbppo.make_envs(a) for a in seed_args]
-    obs = np.stack([e.reset(seed=s)[0] for e, s in zip(envs, seeds)])
+    obs = np.stack([hjbppo.reset_envs(e, s) for e, s in zip(envs, seeds)])
     for ref, s in zip(refs, seeds):
-        ref["obs"] = ref["envs"].reset(seed=s)[0]
+        ref["obs"] = hjbppo.reset_envs(ref["envs"], s)
     for iteration in range(2):
         eps = torch.stack([torch.randn((T, 1, 6), generator=g) for g in generators])
         perms = torch.stack([torch.stack([torch.randperm(T, generator=g) for g in generators]) for _ in range(10)])
@@ -127,6 +128,20 @@ def test_batched_iterations_equal_hjbppo_field_by_field_on_halfcheetah():
                 assert torch.allclose(unstacked[name], value, rtol=0, atol=2e-6), (iteration, seeds[k], name)
     for name, value in refs[0]["agent"].state_dict().items():  # the comparison is not of untouched weights
         assert name.startswith("obs_") or (value - initial[name]).abs().max() > 1e-4, name
+
+
+def test_a_batch_on_the_lean_envs_is_the_batch_on_gymnasiums_vector_envs(tmp_path, monkeypatch):
+    """Hopper-v4 (terminations) and Reacher-v4 (time limits), two seeds each: every seed's files are those of the
+    same batch stepped through Gymnasium's vector stack."""
+    for env_id in ("Hopper-v4", "Reacher-v4"):
+        argv = ["--seeds", "1", "2", "--env-id", env_id, "--num-steps", "512", "--total-timesteps", "1536",
+                "--eval-episodes", "2"]
+        lean = batched.train(*batched.parse_args([*argv, "--run-dir", str(tmp_path / env_id / "lean")]))
+        with monkeypatch.context() as m:
+            vector_envs(m)
+            vector = batched.train(*batched.parse_args([*argv, "--run-dir", str(tmp_path / env_id / "vector")]))
+        for a, b in zip(lean, vector, strict=True):
+            assert_same_run(a, b)
 
 
 def test_killed_batch_resumes_and_logs_every_update_once(tmp_path):
