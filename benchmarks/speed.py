@@ -1,7 +1,7 @@
 """Side-by-side speed benchmark: env-only ceiling, hjbppo (lambda 0 and the paper's lambda), SB3 PPO.
 
     python benchmarks/speed.py [--env-id Reacher-v4] [--steps 20480] [--repeats 3]
-    python benchmarks/speed.py --batched 1 4 8 16 [--env-id HalfCheetah-v4] [--steps 20480]  # the seed-batched engine
+    python benchmarks/speed.py --batched 1 8 16 [--env-id HalfCheetah-v4] [--steps 20480]  # batched engine and SB3
 
 Every measurement runs in its own subprocess, one after another (never two at once), with one torch
 thread, the same env, step budget and seed. Rounds are interleaved (env, hjbppo 0, hjbppo lambda, SB3,
@@ -39,6 +39,22 @@ def worker_env(env_id, steps, seed):
     return {"wall_s": wall, "rollout_s": wall, "update_s": 0.0}
 
 
+def worker_vector_env(env_id, steps, seed):
+    """What hjbppo.step_envs replaces: Gymnasium's SyncVectorEnv (SAME_STEP) in RecordEpisodeStatistics."""
+    import gymnasium as gym
+
+    envs = gym.wrappers.vector.RecordEpisodeStatistics(gym.vector.SyncVectorEnv(
+        [lambda: gym.make(env_id)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP))
+    envs.reset(seed=seed)
+    envs.action_space.seed(seed)
+    actions = [envs.action_space.sample() for _ in range(steps)]
+    t0 = time.perf_counter()
+    for action in actions:
+        envs.step(action)
+    wall = time.perf_counter() - t0
+    return {"wall_s": wall, "rollout_s": wall, "update_s": 0.0}
+
+
 def worker_hjbppo(env_id, steps, seed, lambda_hjb):
     sys.path.insert(0, ROOT)
     import hjbppo
@@ -72,14 +88,16 @@ def worker_batched(env_id, steps, seeds):
 
 
 def batched_table(args):
-    """Per-seed training time of the batched engine at each K against one hjbppo.py run (the paper's lambda), all
-    measured in turn in this one invocation, and the env-only ceiling."""
+    """Per-seed training time of the batched engine at each K against one hjbppo.py run (the paper's lambda) and
+    SB3's PPO, all measured in turn in this one invocation, and the env-only ceilings (hjbppo's envs, and the
+    Gymnasium vector layer that they replace)."""
     sys.path.insert(0, ROOT)
     from hjbppo import PAPER_LAMBDA_HJB
 
-    programs = [("env-only (random actions)", "env", ()),
+    programs = [("env-only (random actions)", "env", ()), ("env-only, Gymnasium's vector layer", "vector-env", ()),
                 ("hjbppo.py (one seed)", "hjbppo", ("--lambda-hjb", str(PAPER_LAMBDA_HJB[args.env_id])))]
     programs += [(f"batched.py K={k}", "batched", ("--seeds", str(k))) for k in args.batched]
+    programs += [("SB3 PPO MlpPolicy", "sb3", ())]
     runs = {name: [] for name, _, _ in programs}
     for r in range(args.repeats):
         for name, kind, extra in programs:
@@ -90,13 +108,15 @@ def batched_table(args):
              for name, res in runs.items()}
     for row in table.values():  # training time: rollouts and updates (hjbppo.py's wall_s adds its logging)
         row["wall_s"] = row["rollout_s"] + row["update_s"]
-    base = table["hjbppo.py (one seed)"]["wall_s"]
+    base, sb3 = table["hjbppo.py (one seed)"]["wall_s"], table["SB3 PPO MlpPolicy"]["wall_s"]
+    env = table["env-only (random actions)"]["wall_s"]
     print(f"\n{args.env_id}, {args.steps} steps per seed, paper lambda, median of {args.repeats}, 1 torch thread")
-    print("| program | s per seed | rollout s | update s | speed-up per seed |\n|---|---|---|---|---|")
+    print("| program | s per seed | rollout s | update s | vs hjbppo.py | vs SB3 | / env-only |\n"
+          "|---|---|---|---|---|---|---|")
     for name, row in table.items():
-        row["speedup"] = base / row["wall_s"]
+        row.update(speedup=base / row["wall_s"], vs_sb3=sb3 / row["wall_s"], per_env=row["wall_s"] / env)
         print(f"| {name} | {row['wall_s']:.2f} | {row['rollout_s']:.2f} | {row['update_s']:.2f} | "
-              f"{row['speedup']:.2f}x |")
+              f"{row['speedup']:.2f}x | {row['vs_sb3']:.2f}x | {row['per_env']:.2f} |")
     out = args.out or os.path.join(HERE, "results", f"speed_batched_{args.env_id}.json")
     os.makedirs(os.path.dirname(out), exist_ok=True)
     with open(out, "w") as f:
@@ -167,6 +187,8 @@ def main():
         torch.set_num_threads(1)
         if args.worker == "env":
             result = worker_env(args.env_id, args.steps, args.seed)
+        elif args.worker == "vector-env":
+            result = worker_vector_env(args.env_id, args.steps, args.seed)
         elif args.worker == "hjbppo":
             result = worker_hjbppo(args.env_id, args.steps, args.seed, args.lambda_hjb)
         elif args.worker == "batched":
