@@ -182,7 +182,7 @@ def train(args):
     agent = Agent(envs["envs"][0].observation_space.shape[0], act_dim, args.norm_obs).to(args.device)
     optimizer = make_optimizer(agent, args)
     run = open_run(args, envs, agent, optimizer)  # run["stop"] is set by the first SIGINT/SIGTERM
-    obs = reset_envs(envs, args.seed + run["global_step"])  # a resumed run starts fresh episodes
+    obs = run["obs"]  # the reset envs' first obs, or a resumed run's envs as its checkpoint left them
     with write_errors_in_one_line(run):  # a full disk: one line, the last checkpoint intact
         while run["update"] < run["num_updates"] and not run["stop"].is_set():
             for group, lr in zip(optimizer.param_groups, (args.learning_rate, args.critic_learning_rate)):
@@ -208,7 +208,7 @@ def train(args):
                 fail(f"a loss became non-finite at update {run['update']} ({losses}); lower --learning-rate"
                      + " or --lambda-hjb"  # HJBPPO
                      + f". Logs so far are in {run['dir']}", code=1)
-            run["boundary"] = boundary_state(run)  # what a checkpoint holds besides the networks and optimizer
+            run["boundary"] = boundary_state(run, obs)  # what a checkpoint holds besides the networks and optimizer
             if (args.checkpoint_every and run["update"] % args.checkpoint_every == 0) or run["update"] == run["num_updates"]:
                 checkpoint(run, args)
         return close_run(run, args, agent)
@@ -296,64 +296,91 @@ def normalize_rewards(ro, run, gamma):  # --norm-reward, as SB3's VecNormalize: 
 
 # ----------------------------------------------------------------------------- plumbing (no math below)
 def parse_args(argv=None):
+    """The flags given (parsed once) over the defaults, or with --resume over the run's saved arguments."""
     p = argparse.ArgumentParser(description="HJBPPO (lambda-hjb > 0) or PPO (lambda-hjb 0) on a Gymnasium Box env.",
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    a = p.add_argument
-    a("--env-id", default="Reacher-v4", help="Gymnasium id with Box observations and actions")
-    a("--total-timesteps", type=int, default=1_000_000, help="paper: 1M (10M on some tasks)")
-    a("--num-envs", type=int, default=1, help="parallel envs (SB3 default)")
-    a("--seed", type=int, default=1, help="seeds python, numpy, torch and the envs; also the eval episodes")
-    a("--num-steps", type=int, default=2048, help="Table 1: horizon T per env per update")
-    a("--learning-rate", type=float, default=3e-4, help="Table 1: Adam stepsize (alpha_1, actor)")
-    a("--critic-learning-rate", type=float, default=None, help="Algorithm 1: alpha_2; None: --learning-rate")
-    a("--update-epochs", type=int, default=10, help="Table 1: epochs per update")
-    a("--minibatch-size", type=int, default=64, help="Table 1: minibatch size")
-    a("--gamma", type=float, default=0.99, help="Table 1: discount")
-    a("--gae-lambda", type=float, default=0.95, help="Table 1: GAE parameter")
-    a("--lambda-hjb", type=float, default=None, help="Table 2 weight of MSE_f; None: the paper's")  # HJBPPO
-    a("--hjb-form", choices=("paper", "consistent"), default="paper", help="paper: eq. (6) as printed")  # HJBPPO
-    a("--dt", type=float, default=None, help="env time step of eq. (6); None: env.unwrapped.dt")  # HJBPPO
-    a("--clip-coef", type=float, default=0.2, help="SB3 default: clip range epsilon")
-    a("--clip-vloss", action="store_true", help="clip the value loss as CleanRL does (SB3 default: off)")
-    a("--ent-coef", type=float, default=0.0, help="SB3 default")
-    a("--vf-coef", type=float, default=0.5, help="SB3 default; gives Algorithm 1's 0.5 * MSE_u")
-    a("--max-grad-norm", type=float, default=0.5, help="SB3 default")
-    a("--clip-grad", choices=("joint", "apart"), default="joint",
-      help="joint: one norm over actor and critic (SB3); apart: each network's own (Algorithm 1, lines 7 and 9)")
-    a("--norm-adv", action=argparse.BooleanOptionalAction, default=True, help="SB3 default: per-minibatch")
-    a("--anneal-lr", action="store_true", help="linear learning-rate decay to 0 (SB3 default: constant)")
-    a("--norm-obs", action="store_true", help="running observation normalisation inside the networks")
-    a("--norm-reward", action="store_true", help="scale rewards by the std of the discounted return")
-    a("--torch-threads", type=int, default=1, help="small MLPs run fastest on one thread")
-    a("--device", default="cpu", help="torch device of the networks (the envs run on the CPU)")
-    a("--run-dir", default="runs", help="parent folder of the run directories")
-    a("--exp-name", default="hjbppo", help="part of the default --run-name")
-    a("--run-name", default=None, help="run directory in --run-dir; None: <env>__<exp-name>__<seed>__<unix time>")
-    a("--save-model", action=argparse.BooleanOptionalAction, default=True, help="write model.pt at the end")
-    a("--capture-video", action="store_true", help="record the evaluation episodes to <run>/videos/ as MP4")
-    a("--track", action="store_true", help="log to Weights & Biases, as CleanRL does (pip install wandb)")
-    a("--wandb-project-name", default="hjbppo", help="W&B project")
-    a("--wandb-entity", default=None, help="W&B team or user; None: your default")
-    a("--eval-episodes", type=int, default=10, help="deterministic episodes u(x) = mu(x) at the end / with --eval")
-    a("--checkpoint-every", type=int, default=50, help="updates between checkpoints (0: at the end and on signals)")
-    a("--resume", default=None, metavar="RUN_DIR_OR_CHECKPOINT", help="continue a run in its own directory")
-    a("--eval", default=None, metavar="RUN_DIR_OR_MODEL", help="evaluate a saved policy; no training")
-    args = p.parse_args(argv)
-    typed = p.parse_args(argv, namespace=argparse.Namespace(**dict.fromkeys(vars(args), p)))  # p as a sentinel:
-    given = {k: v for k, v in vars(typed).items() if v is not p}  # argparse fills no default in, so these were given
-    if args.resume and args.eval:
+                                argument_default=argparse.SUPPRESS, allow_abbrev=False)  # a flag not given is absent
+    p.error = lambda message: fail(f"{message} (python {os.path.basename(__file__)} --help lists the flags)")
+    defaults = {}
+
+    def a(flag, default, help, **kwargs):
+        defaults[flag[2:].replace("-", "_")] = default
+        p.add_argument(flag, help=f"{help} (default: {default})", **kwargs)
+    a("--env-id", "Reacher-v4", "Gymnasium id with Box observations and actions")
+    a("--total-timesteps", 1_000_000, "paper: 1M (10M on some tasks)", type=integer)
+    a("--num-envs", 1, "parallel envs (SB3 default)", type=integer)
+    a("--seed", 1, "seeds python, numpy, torch and the envs; also the eval episodes", type=integer)
+    a("--num-steps", 2048, "Table 1: horizon T per env per update", type=integer)
+    a("--learning-rate", 3e-4, "Table 1: Adam stepsize (alpha_1, actor)", type=float)
+    a("--critic-learning-rate", None, "Algorithm 1: alpha_2; None: --learning-rate", type=float)
+    a("--update-epochs", 10, "Table 1: epochs per update", type=integer)
+    a("--minibatch-size", 64, "Table 1: minibatch size", type=integer)
+    a("--gamma", 0.99, "Table 1: discount", type=float)
+    a("--gae-lambda", 0.95, "Table 1: GAE parameter", type=float)
+    a("--lambda-hjb", None, "Table 2 weight of MSE_f; None: the paper's", type=float)  # HJBPPO
+    a("--hjb-form", "paper", "paper: eq. (6) as printed", choices=("paper", "consistent"))  # HJBPPO
+    a("--dt", None, "env time step of eq. (6); None: env.unwrapped.dt", type=float)  # HJBPPO
+    a("--clip-coef", 0.2, "SB3 default: clip range epsilon", type=float)
+    a("--clip-vloss", False, "clip the value loss as CleanRL does (SB3 default: off)", action="store_true")
+    a("--ent-coef", 0.0, "SB3 default", type=float)
+    a("--vf-coef", 0.5, "SB3 default; gives Algorithm 1's 0.5 * MSE_u", type=float)
+    a("--max-grad-norm", 0.5, "SB3 default", type=float)
+    a("--clip-grad", "joint", "joint: one norm over actor and critic (SB3); apart: each network's own (Algorithm 1, "
+      "lines 7 and 9)", choices=("joint", "apart"))
+    a("--norm-adv", True, "SB3 default: per-minibatch", action=argparse.BooleanOptionalAction)
+    a("--anneal-lr", False, "linear learning-rate decay to 0 (SB3 default: constant)", action="store_true")
+    a("--norm-obs", False, "running observation normalisation inside the networks", action="store_true")
+    a("--norm-reward", False, "scale rewards by the std of the discounted return", action="store_true")
+    a("--torch-threads", 1, "torch's CPU threads: small MLPs run fastest on one", type=integer)
+    a("--device", "cpu", "torch device of the networks, e.g. cuda (the envs run on the CPU)")
+    a("--run-dir", "runs", "parent folder of the run directories")
+    a("--exp-name", "hjbppo", "part of the default --run-name")
+    a("--run-name", None, "run directory in --run-dir; None: <env>__<exp-name>__<seed>__<unix time>")
+    a("--save-model", True, "write model.pt at the end", action=argparse.BooleanOptionalAction)
+    a("--capture-video", False, "record the evaluation episodes to <run>/videos/ as MP4", action="store_true")
+    a("--track", False, "log to Weights & Biases, as CleanRL does (pip install wandb)", action="store_true")
+    a("--wandb-project-name", "hjbppo", "W&B project")
+    a("--wandb-entity", None, "W&B team or user; None: your default")
+    a("--eval-episodes", 10, "deterministic episodes u(x) = mu(x) at the end / with --eval", type=integer)
+    a("--checkpoint-every", 50, "updates between checkpoints (0: at the end and on signals)", type=integer)
+    a("--resume", None, "continue a run in its own directory", metavar="RUN_DIR_OR_CHECKPOINT")
+    a("--eval", None, "evaluate a saved policy; no training", metavar="RUN_DIR_OR_MODEL")
+    given = vars(p.parse_args(argv))
+    if "resume" in given and "eval" in given:
         fail("--resume and --eval exclude each other")
-    if args.resume:  # the saved arguments; only --total-timesteps may change
-        ckpt = load_file(args.resume, need="checkpoint")
-        saved = ckpt["args"]
+    args = argparse.Namespace(**{**defaults, **given})
+    if args.resume:  # the run's saved arguments; only --total-timesteps may change
+        args.resume = args.resume if os.path.isdir(args.resume) else os.path.dirname(args.resume) or "."
+        saved = saved_args(args.resume)
         for k, v in given.items():
             if k not in ("resume", "total_timesteps") and saved.get(k) != v:
                 fail(f"--{k.replace('_', '-')} {v} contradicts the resumed run's {saved.get(k)}; drop the flag")
-        args = argparse.Namespace(**{**vars(args), **saved, "resume": ckpt["file"],
-                                     "total_timesteps": given.get("total_timesteps", saved["total_timesteps"])})
+        total = given.get("total_timesteps", saved["total_timesteps"])
+        if os.path.exists(os.path.join(args.resume, "eval.json")) and total <= saved["total_timesteps"]:
+            fail(f"{args.resume} has finished its {saved['total_timesteps']} steps; pass a larger --total-timesteps to "
+                 "train it further, or --eval it")
+        args = argparse.Namespace(**{**vars(args), **saved, "resume": args.resume, "total_timesteps": total})
     if args.eval and not args.eval_episodes > 0:
         fail(f"--eval-episodes must be positive, got {args.eval_episodes}")
     return args if args.eval else check_machine(check_args(args))
+
+
+def integer(text):  # argparse type: 1000000, 1_000_000 and 1e6 alike; 1.5 is refused
+    try:
+        return int(text)
+    except ValueError:
+        value = float(text)  # not a number at all: argparse reports the ValueError
+    if not value.is_integer():
+        raise argparse.ArgumentTypeError(f"{text} is not a whole number")
+    return int(value)
+
+
+def saved_args(run_dir):  # the arguments a run was last started with (its config.json)
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            return json.load(f)["args"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        fail(f"cannot read the arguments of {run_dir} from its config.json ({type(e).__name__}); pass the directory "
+             "of a run that hjbppo.py wrote")
 
 
 def check_args(args):
@@ -368,6 +395,7 @@ def check_args(args):
         "critic_learning_rate", "max_grad_norm", "eval_episodes")]
     rules += [(n, getattr(args, n) >= 0, "be >= 0") for n in ("checkpoint_every", "clip_coef", "vf_coef", "ent_coef")]
     rules += [("gamma", 0 < args.gamma <= 1, "lie in (0, 1]"), ("gae_lambda", 0 <= args.gae_lambda <= 1, "lie in [0, 1]")]
+    rules += [(n, math.isfinite(v), "be finite") for n, v in vars(args).items() if isinstance(v, float)]
     rules += [("lambda_hjb", args.lambda_hjb >= 0, "be >= 0"), ("dt", args.dt is None or args.dt > 0, "be positive")]  # HJBPPO
     rules += [("minibatch_size", args.minibatch_size <= batch, f"not exceed the rollout ({batch} steps)"),
               ("total_timesteps", args.total_timesteps >= batch, f"be at least one rollout ({batch} steps)"),
@@ -406,6 +434,8 @@ def make_env(env_id, **kwargs):
         __import__("mujoco").set_mju_user_warning(lambda m: "deprecated" in m or print(m, file=sys.stderr))
     try:
         env = gym.make(env_id, **kwargs)
+    except gym.error.DependencyNotInstalled as e:
+        fail(f"{env_id} needs a package that is not installed: {e}")
     except gym.error.Error as e:
         fail(f"unknown environment {env_id!r} ({e}); pass a registered Gymnasium id, e.g. Reacher-v4")
     for name, space in (("action", env.action_space), ("observation", env.observation_space)):
@@ -424,8 +454,39 @@ def reset_envs(envs, seed):  # as SyncVectorEnv.reset(seed=seed): env i is seede
     return np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs["envs"])])
 
 
+def envs_state(envs, obs):
+    """All that the envs' next steps depend on, for an exact resume: each env's mjData arrays (MuJoCo's simulation
+    state, and the quantities derived from it, which some tasks read before they step) and time, its RNG and its
+    time limit's count; each episode's return and length so far; the obs to act on next."""
+    return {"obs": torch.from_numpy(obs.copy()), "returns": torch.from_numpy(envs["returns"].copy()),
+            "lengths": torch.from_numpy(envs["lengths"].copy()), "envs": [{
+                "mjdata": {k: v.tobytes() for k in dir(data) if isinstance(v := getattr(data, k), np.ndarray) and v.size},
+                "time": data.time, "rng": env.unwrapped.np_random.bit_generator.state,
+                "elapsed_steps": time_limit(env)._elapsed_steps} for env in envs["envs"] for data in [env.unwrapped.data]]}
+
+
+def restore_envs(envs, state):  # envs_state's inverse; returns the obs to act on next
+    for env, saved in zip(envs["envs"], state["envs"], strict=True):
+        env.reset()  # Gymnasium's order check; all that it changes is then overwritten
+        data = env.unwrapped.data
+        for k, v in saved["mjdata"].items():
+            if (array := getattr(data, k)).nbytes == len(v):  # the rest (contacts, constraints) is redone in each step
+                array[...] = np.frombuffer(v, array.dtype).reshape(array.shape)
+        data.time = saved["time"]
+        env.unwrapped.np_random.bit_generator.state = saved["rng"]
+        time_limit(env)._elapsed_steps = saved["elapsed_steps"]
+    envs["returns"][:], envs["lengths"][:] = state["returns"].numpy(), state["lengths"].numpy()
+    return state["obs"].numpy()
+
+
+def time_limit(env):  # the TimeLimit wrapper of a gym.make env
+    while not isinstance(env, gym.wrappers.TimeLimit):
+        env = env.env
+    return env
+
+
 def step_envs(envs, actions):
-    """Speed trick for gym.vector.SyncVectorEnv (SAME_STEP autoreset) inside gym.wrappers.vector.RecordEpisodeStatistics,
+    """Speed trick for gym.vector.SyncVectorEnv (SAME_STEP autoreset) in gym.wrappers.vector.RecordEpisodeStatistics,
     whose bookkeeping costs as much as MuJoCo's step: each env steps directly, and one whose episode ends reports its
     return and length and resets. Returns (obs to act on next, the real x_{t+1}, rewards, terminated, truncated, the
     ended episodes' (return, length) in env order). At an episode's end x_{t+1} is the final obs, not the reset obs,
@@ -487,21 +548,24 @@ def open_run(args, envs, agent, optimizer):  # directory, logs, counters, signal
     ckpt = load_file(args.resume, need="checkpoint") if args.resume else {}
     if args.resume:
         agent.load_state_dict(ckpt["agent"]), optimizer.load_state_dict(ckpt["optimizer"])
-        run.update({k: ckpt[k] for k in ("ret_moments", "update", "global_step")}, dir=os.path.dirname(args.resume))
+        run.update({k: ckpt[k] for k in ("ret_moments", "update", "global_step")}, dir=args.resume)
+        if run["update"] > run["num_updates"]:
+            fail(f"{args.resume} has trained {run['global_step']} steps; --total-timesteps {args.total_timesteps} is "
+                 "fewer: pass at least that many")
         run["recent_returns"].extend(ckpt["recent_returns"])
-        rng = ckpt["rng"]
-        random.setstate(rng["python"]), torch.set_rng_state(rng["torch"])
-        np.random.set_state((rng["numpy"][0], np.array(rng["numpy"][1], dtype=np.uint32), *rng["numpy"][2:]))
+        run["discounted"], run["obs"] = ckpt["discounted"].numpy(), restore_envs(envs, ckpt["envs"])
+        set_rng_state(ckpt["rng"], agent.obs_mean.device)
         print(f"resuming {run['dir']} at update {run['update']}, step {run['global_step']}")
     else:  # a new directory, never an existing run's (a --run-name was checked free)
         base = os.path.join(args.run_dir, args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__"
                                                            f"{int(time.time())}")
         candidates = [base] + [f"{base}_{i}" for i in range(1, 100)]  # a run of the same name and second: a suffix
         run["dir"] = make_run_dir(next(d for d in candidates if not os.path.exists(d)), "--run-dir")
+        run["obs"] = reset_envs(envs, args.seed)
     with write_errors_in_one_line(run):  # config.json and the logs' first writes
-        open_logs(run, args, "hjbppo.py", resumed=bool(args.resume), wandb_id=ckpt.get("wandb_id"))
+        open_logs(run, args, os.path.basename(__file__), resumed=bool(args.resume), wandb_id=ckpt.get("wandb_id"))
     stop_on_signals(run)
-    run["boundary"] = boundary_state(run)  # an interrupt mid-rollout checkpoints this, dropping the partial rollout
+    run["boundary"] = boundary_state(run, run["obs"])  # a stop mid-rollout checkpoints this; the rollout is redone
     return run
 
 
@@ -513,6 +577,11 @@ def stop_on_signals(run):  # a first SIGINT/SIGTERM sets run["stop"]: finish the
         run["stop"].set()
         print(f"\n{signal.Signals(signum).name}: stopping after this step (again to quit now)", file=sys.stderr)
     run["previous_handlers"] = signal.signal(signal.SIGINT, handler), signal.signal(signal.SIGTERM, handler)
+
+
+def ignore_signals():  # once a stop's checkpoint is written: exit 128 + n even if a signal lands in Python's shutdown
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
 
 
 def make_run_dir(path, flag):
@@ -556,17 +625,30 @@ def trim_logs(run_dir, update, global_step):  # on resume: rows past the checkpo
         save_file(path, text.getvalue().encode())
 
 
-def boundary_state(run):  # all a checkpoint holds besides networks and optimizer (which change only in updates)
-    name, keys, pos, has_gauss, gauss = np.random.get_state()  # as plain lists: torch.load(weights_only=True)
+def boundary_state(run, obs):  # all a checkpoint holds besides networks and optimizer (which change only in updates)
     return {"update": run["update"], "global_step": run["global_step"], "ret_moments": run["ret_moments"],
-            "recent_returns": list(run["recent_returns"]), "rng": {"python": random.getstate(), "numpy": [
-                name, keys.tolist(), pos, has_gauss, gauss], "torch": torch.get_rng_state()}}
+            "discounted": torch.from_numpy(run["discounted"].copy()), "recent_returns": list(run["recent_returns"]),
+            "rng": rng_state(run["agent"].obs_mean.device), "envs": envs_state(run["envs"], obs)}
+
+
+def rng_state(device):  # every generator a run draws from: Python's, NumPy's, torch's on the CPU and on the device
+    name, keys, pos, has_gauss, gauss = np.random.get_state()  # as plain lists: torch.load(weights_only=True)
+    state = {"python": random.getstate(), "numpy": [name, keys.tolist(), pos, has_gauss, gauss],
+             "torch": torch.get_rng_state()}
+    return {**state, "device": torch.cuda.get_rng_state(device)} if device.type == "cuda" else state
+
+
+def set_rng_state(state, device):
+    random.setstate(state["python"]), torch.set_rng_state(state["torch"])
+    np.random.set_state((state["numpy"][0], np.array(state["numpy"][1], dtype=np.uint32), *state["numpy"][2:]))
+    if device.type == "cuda":
+        torch.cuda.set_rng_state(state["device"], device)
 
 
 def checkpoint(run, args):  # the networks, the optimizer and the state at the last update's end (run["boundary"])
-    save_file(os.path.join(run["dir"], "checkpoint.pt"), {"format": FORMAT, "args": vars(args), "agent": run[
-        "agent"].state_dict(), "optimizer": run["optimizer"].state_dict(), "wandb_id": run["wandb"] and run[
-        "wandb"].id, **run["boundary"]})
+    save_file(os.path.join(run["dir"], "checkpoint.pt"), {
+        "format": FORMAT, "columns": list(PROGRESS_COLUMNS), "args": vars(args), "agent": run["agent"].state_dict(),
+        "optimizer": run["optimizer"].state_dict(), "wandb_id": run["wandb"] and run["wandb"].id, **run["boundary"]})
 
 
 def save_file(path, data):  # via a .tmp and a rename: a failed write leaves the old file, no .tmp
@@ -649,6 +731,7 @@ def close_files(run, after_error=False):
 def close_run(run, args, agent):  # model.pt and the evaluation; after a signal, a checkpoint and exit
     if run["stop"].is_set():
         checkpoint(run, args)  # still under our handler: a second signal now exits, the old checkpoint intact
+        ignore_signals()
         close_files(run)
         resume = shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run["dir"]])
         print(f"interrupted at update {run['update']}/{run['num_updates']}; checkpoint in {run['dir']}/checkpoint.pt"
@@ -675,6 +758,12 @@ def load_file(path, need):  # a checkpoint (need="checkpoint"), or a model or ch
         fail(f"cannot read {file} ({type(e).__name__}); pass a run directory or its checkpoint.pt / model.pt")
     if not isinstance(data, dict) or data.get("format") != FORMAT or (need == "checkpoint" and "optimizer" not in data):
         fail(f"{file} is not an hjbppo {need} file; pass a run directory, or its {need}.pt")
+    if need == "checkpoint" and "envs" not in data:
+        fail(f"{file} is an earlier hjbppo.py's checkpoint, without the envs' state that an exact resume needs; "
+             "resume it with the version that wrote it, or start the run again")
+    if need == "checkpoint" and data["columns"] != list(PROGRESS_COLUMNS):
+        fail(f"{file} is a checkpoint of another program (its progress.csv has the columns "
+             f"{','.join(data['columns'])}); resume it with the program that wrote it")
     return {**data, "file": file}
 
 
@@ -682,13 +771,13 @@ def evaluate(agent, env_id, episodes, seed, video_dir=None):  # returns of u(x) 
     env = make_env(env_id, **({"render_mode": "rgb_array"} if video_dir else {}))
     if video_dir:
         env = gym.wrappers.RecordVideo(env, video_dir, lambda _: True, name_prefix=f"eval-seed{seed}", disable_logger=True)
-    low, high, returns = env.action_space.low, env.action_space.high, []
+    low, high, returns, device = env.action_space.low, env.action_space.high, [], agent.obs_mean.device
     with torch.no_grad():
         for i in range(episodes):
             obs, _ = env.reset(seed=seed if i == 0 else None)  # seeded once: the episodes differ
             done, total = False, 0.0
             while not done:
-                action = agent.mean(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+                action = agent.mean(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
                 obs, reward, terminated, truncated, _ = env.step(np.clip(action, low, high))
                 total, done = total + float(reward), terminated or truncated
             returns.append(total)

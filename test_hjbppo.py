@@ -3,6 +3,7 @@ finite differences, a slow reference loop, a closed-form solution, or a plain to
 import contextlib
 import copy
 import csv
+import importlib.util
 import itertools
 import json
 import math
@@ -572,6 +573,10 @@ def test_deleting_the_hjbppo_lines_leaves_the_ppo_that_lambda_zero_runs(tmp_path
     assert [{k: r[k] for k in stripped[0]} for r in ref] == stripped and len(stripped) == 3
     for name in ("episodes.csv", "eval.json"):
         assert open_text(tmp_path, "stripped", name) == open_text(tmp_path, "ref", name)
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), "--resume", str(tmp_path / "stripped"),
+                           "--total-timesteps", "4096"], capture_output=True, text=True, check=False)
+    assert proc.returncode == 2 and "is a checkpoint of another program" in proc.stderr, proc.stderr  # one line
+    assert proc.stderr.count("\n") == 1 and json.loads(open_text(tmp_path, "stripped", "config.json"))["engine"] == "ppo.py"
 
 
 def test_at_lambda_zero_training_does_not_depend_on_dt(tmp_path):
@@ -600,10 +605,23 @@ BAD_INPUTS = [
     (["--seed", "-1"], "--seed must lie in [0, "),
     (["--seed", str(2**32 - 1)], "--seed must lie in [0, "),
     (["--vf-coef", "-1"], "--vf-coef must be >= 0"),
+    (["--lambda-hjb", "inf"], "--lambda-hjb must be finite, got inf"),
+    (["--learning-rate", "inf"], "--learning-rate must be finite, got inf"),
+    (["--total-timesteps", "2048.5"], "argument --total-timesteps: 2048.5 is not a whole number"),
+    (["--total-timesteps", "lots"], "argument --total-timesteps: invalid integer value: 'lots'"),
+    (["--no-such-flag"], "unrecognized arguments: --no-such-flag"),
+    pytest.param(["--env-id", "BipedalWalker-v3", "--lambda-hjb", "0"], "needs a package that is not installed: Box2D",
+                 marks=pytest.mark.skipif(bool(importlib.util.find_spec("Box2D")), reason="Box2D is installed here")),
     (["--device", "foo"], "--device foo is not usable here"),
     pytest.param(["--device", "cuda"], "--device cuda is not usable here",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this torch has CUDA: cuda is usable")),
 ]
+
+
+def test_integral_floats_are_integers_as_cleanrl_users_type_them():
+    args = hjbppo.parse_args(["--total-timesteps", "1e6", "--num-steps", "2_048", "--seed", "3.0"])
+    assert (args.total_timesteps, args.num_steps, args.seed) == (1_000_000, 2048, 3)
+    assert all(type(v) is int for v in (args.total_timesteps, args.num_steps, args.seed))
 
 
 @pytest.mark.parametrize("argv,message", BAD_INPUTS)
@@ -864,6 +882,88 @@ def test_resume_after_a_kill_without_checkpoint_redoes_the_lost_updates_once(tmp
     assert [e.step for e in events.Scalars("charts/episodic_return")] == [int(e["global_step"]) for e in full_episodes]
 
 
+TASKS = ("HalfCheetah-v4", "Ant-v4", "Reacher-v4", "Swimmer-v4", "InvertedDoublePendulum-v4", "Humanoid-v4",
+         "HumanoidStandup-v4", "InvertedPendulum-v4", "Hopper-v4", "Walker2d-v4")
+
+
+@pytest.mark.parametrize("env_id", TASKS)
+def test_envs_state_restores_each_task_bit_for_bit(env_id):
+    """Two envs stepped 137 random steps, their state restored into fresh envs reset with another seed: the next 263
+    steps (episode ends and their resets included) are the same, bit for bit, as those of the envs left alone."""
+    args = hjbppo.parse_args(["--env-id", env_id, "--num-envs", "2", "--lambda-hjb", "0"])
+    alone, restored = hjbppo.make_envs(args), hjbppo.make_envs(args)
+    obs = hjbppo.reset_envs(alone, 3)
+    hjbppo.reset_envs(restored, 99)
+    space = alone["envs"][0].action_space
+    actions = np.random.default_rng(0).uniform(space.low, space.high, (400, 2, *space.shape)).astype(np.float32)
+    for action in actions[:137]:
+        obs = hjbppo.step_envs(alone, action)[0]
+    assert np.array_equal(hjbppo.restore_envs(restored, hjbppo.envs_state(alone, obs)), obs)
+    for t, action in enumerate(actions[137:]):
+        for name, a, b in zip(("obs", "next_obs", "rewards", "terminated", "truncated", "ended"),
+                              hjbppo.step_envs(alone, action), hjbppo.step_envs(restored, action)):
+            assert np.array_equal(a, b), (t, name)
+
+
+def kill_and_resume(tmp_path, script, signum, rows, argv):
+    """The run left alone, and the same run stopped by `signum` once `rows` progress rows are logged, then resumed
+    by the same command (batched.py) or --resume (hjbppo.py); returns both run directories (per seed)."""
+    batched = script.endswith("batched.py")
+    out = {}
+    for name in ("alone", "stopped"):
+        where = ["--run-dir", str(tmp_path / name)] if batched else ["--run-dir", str(tmp_path), "--run-name", name]
+        cmd = [sys.executable, os.path.join(HERE, script), *argv, *where]
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        progress = tmp_path / name / ("seed2" if batched else "") / "progress.csv"
+        while name == "stopped" and proc.poll() is None and not (progress.exists() and
+                                                                 len(progress.read_text().splitlines()) > rows):
+            time.sleep(0.01)
+        if name == "stopped":
+            proc.send_signal(signum)
+        _, err = proc.communicate(timeout=300)
+        if name == "stopped":
+            assert proc.returncode == (-signum if signum == signal.SIGKILL else 128 + signum), err
+            again = cmd if batched else [sys.executable, os.path.join(HERE, script), "--resume", str(tmp_path / name)]
+            resumed = subprocess.run(again, capture_output=True, text=True, check=False, timeout=300)
+            assert resumed.returncode == 0 and "resuming" in resumed.stdout, resumed.stderr
+        else:
+            assert proc.returncode == 0, err
+        out[name] = [tmp_path / name / f"seed{k}" for k in (1, 2)] if batched else [tmp_path / name]
+    return out
+
+
+@pytest.mark.parametrize("script,signum,rows", [("hjbppo.py", signal.SIGKILL, 3), ("hjbppo.py", signal.SIGINT, 4),
+                                                ("benchmarks/batched.py", signal.SIGKILL, 3),
+                                                ("benchmarks/batched.py", signal.SIGTERM, 2)])
+def test_a_killed_or_stopped_run_resumes_to_the_run_left_alone(tmp_path, script, signum, rows):
+    """HalfCheetah-v4's 1000-step episodes outlive its 512-step rollouts, so the resume starts mid-episode: a SIGKILL
+    after a checkpoint (every 2 updates) or a SIGINT/SIGTERM at any point, then the resume, end in the same
+    progress.csv (timing aside), episodes.csv, eval.json and model.pt as the run left alone."""
+    argv = ["--env-id", "HalfCheetah-v4", "--num-steps", "512", "--minibatch-size", "128", "--update-epochs", "4",
+            "--total-timesteps", "4096", "--checkpoint-every", "2", "--eval-episodes", "1"]
+    argv += ["--seeds", "1", "2"] if "batched" in script else ["--seed", "3"]
+    runs = kill_and_resume(tmp_path, script, signum, rows, argv)
+    for alone, stopped in zip(runs["alone"], runs["stopped"], strict=True):
+        assert_same_run(alone, stopped)
+        assert len(read_csv(alone / "progress.csv")) == 8
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here: --device cuda is tested on a GPU")
+def test_cuda_trains_evaluates_and_resumes_to_the_run_left_alone(tmp_path):
+    """--device cuda end to end: training, the final evaluation, a SIGKILL after a checkpoint and the resume (the
+    device generator restored) give the run left alone; --eval evaluates its model."""
+    argv = ["--env-id", "HalfCheetah-v4", "--num-steps", "512", "--minibatch-size", "128", "--update-epochs", "4",
+            "--total-timesteps", "4096", "--checkpoint-every", "2", "--eval-episodes", "2", "--seed", "3",
+            "--device", "cuda"]
+    runs = kill_and_resume(tmp_path, "hjbppo.py", signal.SIGKILL, 3, argv)
+    (alone,), (stopped,) = runs["alone"], runs["stopped"]
+    assert_same_run(alone, stopped)
+    assert torch.load(alone / "checkpoint.pt", weights_only=True)["rng"]["device"].numel() > 0
+    again = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), "--eval", str(alone), "--eval-episodes",
+                            "3", "--seed", "3"], capture_output=True, text=True, check=False)  # the model, on the CPU
+    assert again.returncode == 0 and json.loads((alone / "eval.json").read_text())["episodes"] == 3, again.stderr
+
+
 def test_resume_is_deterministic_and_checks_flags(tmp_path, capsys):
     first = hjbppo.train(run_args(tmp_path / "a", "--total-timesteps", "256"))
     copy = tmp_path / "b"
@@ -879,6 +979,27 @@ def test_resume_is_deterministic_and_checks_flags(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         hjbppo.parse_args(["--resume", first, "--gamma", "0.5"])
     assert exc.value.code == 2 and "contradicts" in capsys.readouterr().err
+
+
+def test_resume_refuses_in_one_line_what_it_cannot_continue(tmp_path, capsys):
+    def refused(*argv):
+        with pytest.raises(SystemExit) as exc:
+            hjbppo.train(hjbppo.parse_args(list(argv)))
+        errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("hjbppo.py: error:")]
+        assert exc.value.code == 2 and len(errors) == 1, errors
+        return errors[0]
+    run = hjbppo.train(run_args(tmp_path, "--total-timesteps", "512", "--run-name", "r"))  # 4 updates, finished
+    assert "has finished its 512 steps; pass a larger --total-timesteps" in refused("--resume", run)
+    assert "has finished its 512 steps" in refused("--resume", run, "--total-timesteps", "256")
+    os.remove(os.path.join(run, "eval.json"))  # as if killed after its last checkpoint
+    assert "has trained 512 steps; --total-timesteps 256 is fewer" in refused("--resume", run, "--total-timesteps", "256")
+    ckpt = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=True)
+    torch.save({k: v for k, v in ckpt.items() if k != "envs"}, os.path.join(run, "checkpoint.pt"))
+    assert "an earlier hjbppo.py's checkpoint, without the envs' state" in refused("--resume", run)
+    torch.save({**ckpt, "columns": ckpt["columns"][:5]}, os.path.join(run, "checkpoint.pt"))
+    assert "a checkpoint of another program" in refused("--resume", run)
+    assert "cannot read the arguments of" in refused("--resume", str(tmp_path))  # not a run directory
+    assert not os.path.exists(os.path.join(run, "eval.json")) and len(read_csv(os.path.join(run, "progress.csv"))) == 4
 
 
 def test_eval_is_repeatable_and_rejects_bad_files(tmp_path, capsys):

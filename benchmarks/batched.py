@@ -39,7 +39,7 @@ from torch import nn
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import hjbppo  # noqa: E402
 
-FORMAT = "hjbppo-batched-1"
+FORMAT = "hjbppo-batched-2"
 # The per-layer gradients are views into each group's [K, P] buffer (as hjbppo.make_optimizer's are into [P]); autograd
 # accumulates into them in place all the same, and says so once per layer
 warnings.filterwarnings("ignore", "grad and param do not obey the gradient layout contract")
@@ -247,8 +247,7 @@ def train(ours, seed_args):
     agent = StackedAgent(agents).to(args.device)
     optimizer = make_optimizer(agent, args)
     batch_run = open_batch(ours, seed_args, envs, agent, optimizer, generators)
-    runs = batch_run["runs"]
-    obs = np.stack([hjbppo.reset_envs(e, a.seed + batch_run["global_step"]) for e, a in zip(envs, seed_args)])
+    runs, obs = batch_run["runs"], batch_run["obs"]
     failed = batch_run["failed"]
     with write_errors_in_one_line(batch_run, ours):
         while batch_run["update"] < batch_run["num_updates"] and not batch_run["stop"].is_set():
@@ -284,7 +283,7 @@ def train(ours, seed_args):
                     print(f"seed {a.seed}: {failed[a.seed]}; the other seeds go on", file=sys.stderr)
             if len(failed) == K:
                 break
-            batch_run["boundary"] = boundary_state(batch_run, generators)  # the failed seeds among it
+            batch_run["boundary"] = boundary_state(batch_run, generators, obs)  # the failed seeds among it
             if (args.checkpoint_every and batch_run["update"] % args.checkpoint_every == 0) or \
                     batch_run["update"] == batch_run["num_updates"]:
                 checkpoint(batch_run, ours, seed_args)
@@ -305,9 +304,12 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
         batch_run.update(update=ckpt["update"], global_step=ckpt["global_step"], failed=ckpt["failed"])
         for g, state in zip(generators, ckpt["generators"]):
             g.set_state(state)
+        batch_run["obs"] = np.stack([hjbppo.restore_envs(e, state) for e, state in zip(envs, ckpt["envs"])])
         print(f"resuming {ours.run_dir} at update {ckpt['update']}, step {ckpt['global_step']}")
     elif not os.path.isdir(ours.run_dir):
         hjbppo.make_run_dir(ours.run_dir, "--run-dir")
+    if ckpt is None:
+        batch_run["obs"] = np.stack([hjbppo.reset_envs(e, a.seed) for e, a in zip(envs, seed_args)])
     for k, (a, env) in enumerate(zip(seed_args, envs)):
         run = {"update": batch_run["update"], "global_step": batch_run["global_step"], "dir": seed_dir(ours, a.seed),
                "num_updates": batch_run["num_updates"], "recent_returns": deque(maxlen=50),
@@ -315,7 +317,7 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
                "ret_moments": (torch.zeros(()), torch.ones(()), torch.zeros((), dtype=torch.float64))}
         if ckpt:
             run["recent_returns"].extend(ckpt["recent_returns"][k])
-            run["ret_moments"] = ckpt["ret_moments"][k]
+            run["ret_moments"], run["discounted"] = ckpt["ret_moments"][k], ckpt["discounted"][k].numpy()
         elif os.path.exists(run["dir"]):
             fail(f"{run['dir']} exists but {path} does not; pick another --run-dir or remove it")
         else:
@@ -324,7 +326,7 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
         with write_errors_in_one_line(batch_run, ours):  # config.json and the logs' first writes
             hjbppo.open_logs(run, a, {"name": "benchmarks/batched.py", "seeds": ours.seeds}, resumed=ckpt is not None)
     hjbppo.stop_on_signals(batch_run)  # the first signal stops after this step, a second at once
-    batch_run["boundary"] = boundary_state(batch_run, generators)
+    batch_run["boundary"] = boundary_state(batch_run, generators, batch_run["obs"])
     return batch_run
 
 
@@ -351,11 +353,14 @@ def seed_dir(ours, seed):
     return os.path.join(ours.run_dir, f"seed{seed}")
 
 
-def boundary_state(batch_run, generators):
+def boundary_state(batch_run, generators, obs):  # as hjbppo.boundary_state, per seed: its generator and its envs
+    runs = batch_run["runs"]
     return {"update": batch_run["update"], "global_step": batch_run["global_step"],
             "generators": [g.get_state() for g in generators],
-            "recent_returns": [list(r["recent_returns"]) for r in batch_run["runs"]],
-            "ret_moments": [r["ret_moments"] for r in batch_run["runs"]], "failed": dict(batch_run["failed"])}
+            "recent_returns": [list(r["recent_returns"]) for r in runs],
+            "ret_moments": [r["ret_moments"] for r in runs],
+            "discounted": [torch.from_numpy(r["discounted"].copy()) for r in runs],
+            "envs": [hjbppo.envs_state(r["envs"], o) for r, o in zip(runs, obs)], "failed": dict(batch_run["failed"])}
 
 
 def checkpoint(batch_run, ours, seed_args):
@@ -370,6 +375,9 @@ def load_checkpoint(path, ours, seed_args):
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated, or not a torch file
         fail(f"cannot read {path} ({type(e).__name__}); remove it to start the batch over")
+    if isinstance(ckpt, dict) and ckpt.get("format") == "hjbppo-batched-1":
+        fail(f"{path} is an earlier batched.py's checkpoint, without the envs' state that an exact resume needs; "
+             "resume it with the version that wrote it, or remove it to start the batch over")
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         fail(f"{path} is not a batched.py checkpoint; pick another --run-dir")
     if ckpt["seeds"] != ours.seeds:
@@ -386,6 +394,7 @@ def close_batch(batch_run, ours, seed_args, agent, template, failed):
     runs = batch_run["runs"]
     if batch_run["stop"].is_set():
         checkpoint(batch_run, ours, seed_args)
+        hjbppo.ignore_signals()
         for run in runs:
             hjbppo.close_files(run)
         resume = shlex.join([sys.executable, os.path.relpath(__file__), *sys.argv[1:]])
