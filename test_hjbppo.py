@@ -422,7 +422,8 @@ def vector_envs(monkeypatch=None):
     def make(args):
         vector = gym.vector.SyncVectorEnv([lambda: hjbppo.make_env(args.env_id)] * args.num_envs,
                                           autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        return {"envs": vector.envs, "vector": gym.wrappers.vector.RecordEpisodeStatistics(vector)}
+        return {"envs": vector.envs, "vector": gym.wrappers.vector.RecordEpisodeStatistics(vector),
+                "returns": np.zeros(args.num_envs), "lengths": np.zeros(args.num_envs, dtype=int)}  # its own are inside
 
     def step(envs, actions):
         obs, rewards, terminated, truncated, info = envs["vector"].step(actions)
