@@ -869,6 +869,7 @@ def test_resume_after_a_kill_without_checkpoint_redoes_the_lost_updates_once(tmp
     full_episodes = read_csv(os.path.join(run_dir, "episodes.csv"))
     with open(os.path.join(run_dir, "checkpoint.pt"), "wb") as f:  # as if killed after update 4, checkpoint at 2
         f.write(early)
+    os.remove(os.path.join(run_dir, "eval.json"))  # a run killed there never evaluated
     hjbppo.train(hjbppo.parse_args(["--resume", run_dir, "--total-timesteps", "512"]))
     again = progress_without_timing(run_dir)
     assert [int(r["update"]) for r in again] == [1, 2, 3, 4]
