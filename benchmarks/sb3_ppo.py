@@ -10,9 +10,10 @@ SB3's Monitor), model.zip and eval.json (the deterministic policy over 10 episod
 
 Every --checkpoint-every updates it writes checkpoint.zip (SB3's own save: networks, Adam, step count, plus the
 update count and the last 50 returns). The same command on a run directory with a checkpoint resumes it, as
-`hjbppo.py --resume` does: the log rows after the checkpoint are dropped and redone, and the envs start fresh
-episodes, reset with seed + steps (SB3 does not save its envs). A first SIGINT/SIGTERM finishes the update under
-way, checkpoints it and exits (128 + the signal), as hjbppo.py does; a second exits at once, the last checkpoint intact.
+`hjbppo.py --resume` does, the log rows after the checkpoint dropped and redone; but SB3 does not save its envs or
+generators, so the envs start fresh episodes, reset with seed + steps, and the run is not the run left alone. A
+first SIGINT/SIGTERM finishes the update under way, checkpoints it and exits (128 + the signal), as hjbppo.py does;
+a second exits at once, the last checkpoint intact.
 """
 import argparse
 import csv
@@ -138,7 +139,7 @@ def train(args, steps, checkpoint, resumed):
             hjbppo.fail(f"{args.run_dir} holds a run of other arguments ({saved}); pick another --run-dir")
         env = make_vec_env(args.env_id, n_envs=1, seed=args.seed)
         model = LoggedPPO.load(checkpoint, env=env, device="cpu")
-        model.set_random_seed(args.seed + model.num_timesteps)  # fresh episodes, seeded as hjbppo.py's resume
+        model.set_random_seed(args.seed + model.num_timesteps)  # fresh episodes: SB3 saved no env state
         hjbppo.trim_logs(args.run_dir, model.update_count, model.num_timesteps)  # rows past the checkpoint go
         print(f"resuming {args.run_dir} at update {model.update_count}, step {model.num_timesteps}")
     else:
