@@ -457,16 +457,27 @@ def reset_envs(envs, seed):  # as SyncVectorEnv.reset(seed=seed): env i is seede
 def envs_state(envs, obs):
     """All that the envs' next steps depend on, for an exact resume: each env's mjData arrays (MuJoCo's simulation
     state, and the quantities derived from it, which some tasks read before they step) and time, its RNG and its
-    time limit's count; each episode's return and length so far; the obs to act on next."""
+    time limit's count; each episode's return and length so far; the obs to act on next. An env that is not
+    MuJoCo's has no state here: a resume starts it on a fresh episode."""
+    states = []
+    for env in envs["envs"]:
+        data, limit = getattr(env.unwrapped, "data", None), time_limit(env)
+        arrays = None if data is None else {
+            k: v.tobytes() for k in dir(data) if isinstance(v := getattr(data, k), np.ndarray) and v.size}
+        states.append({"mjdata": arrays, "time": getattr(data, "time", None),
+                       "rng": env.unwrapped.np_random.bit_generator.state,
+                       "elapsed_steps": limit and limit._elapsed_steps})
     return {"obs": torch.from_numpy(obs.copy()), "returns": torch.from_numpy(envs["returns"].copy()),
-            "lengths": torch.from_numpy(envs["lengths"].copy()), "envs": [{
-                "mjdata": {k: v.tobytes() for k in dir(data) if isinstance(v := getattr(data, k), np.ndarray) and v.size},
-                "time": data.time, "rng": env.unwrapped.np_random.bit_generator.state,
-                "elapsed_steps": time_limit(env)._elapsed_steps} for env in envs["envs"] for data in [env.unwrapped.data]]}
+            "lengths": torch.from_numpy(envs["lengths"].copy()), "envs": states}
 
 
-def restore_envs(envs, state):  # envs_state's inverse; returns the obs to act on next
-    for env, saved in zip(envs["envs"], state["envs"], strict=True):
+def restore_envs(envs, state, seed):  # envs_state's inverse; returns the obs to act on next
+    obs = state["obs"].numpy().copy()
+    envs["returns"][:], envs["lengths"][:] = state["returns"].numpy(), state["lengths"].numpy()
+    for i, (env, saved) in enumerate(zip(envs["envs"], state["envs"], strict=True)):
+        if saved["mjdata"] is None:  # not MuJoCo: a fresh episode, seeded by the step
+            obs[i], envs["returns"][i], envs["lengths"][i] = env.reset(seed=seed + i)[0], 0.0, 0
+            continue
         env.reset()  # Gymnasium's order check; all that it changes is then overwritten
         data = env.unwrapped.data
         for k, v in saved["mjdata"].items():
@@ -474,14 +485,16 @@ def restore_envs(envs, state):  # envs_state's inverse; returns the obs to act o
                 array[...] = np.frombuffer(v, array.dtype).reshape(array.shape)
         data.time = saved["time"]
         env.unwrapped.np_random.bit_generator.state = saved["rng"]
-        time_limit(env)._elapsed_steps = saved["elapsed_steps"]
-    envs["returns"][:], envs["lengths"][:] = state["returns"].numpy(), state["lengths"].numpy()
-    return state["obs"].numpy()
+        if time_limit(env):
+            time_limit(env)._elapsed_steps = saved["elapsed_steps"]
+    return obs
 
 
-def time_limit(env):  # the TimeLimit wrapper of a gym.make env
+def time_limit(env):  # the TimeLimit wrapper of a gym.make env, if it has one
     while not isinstance(env, gym.wrappers.TimeLimit):
-        env = env.env
+        env = getattr(env, "env", None)
+        if env is None:
+            return None
     return env
 
 
@@ -553,7 +566,8 @@ def open_run(args, envs, agent, optimizer):  # directory, logs, counters, signal
             fail(f"{args.resume} has trained {run['global_step']} steps; --total-timesteps {args.total_timesteps} is "
                  "fewer: pass at least that many")
         run["recent_returns"].extend(ckpt["recent_returns"])
-        run["discounted"], run["obs"] = ckpt["discounted"].numpy(), restore_envs(envs, ckpt["envs"])
+        run["discounted"] = ckpt["discounted"].numpy()
+        run["obs"] = restore_envs(envs, ckpt["envs"], args.seed + run["global_step"])
         set_rng_state(ckpt["rng"], agent.obs_mean.device)
         print(f"resuming {run['dir']} at update {run['update']}, step {run['global_step']}")
     else:  # a new directory, never an existing run's (a --run-name was checked free)

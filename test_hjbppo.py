@@ -900,7 +900,7 @@ def test_envs_state_restores_each_task_bit_for_bit(env_id):
     actions = np.random.default_rng(0).uniform(space.low, space.high, (400, 2, *space.shape)).astype(np.float32)
     for action in actions[:137]:
         obs = hjbppo.step_envs(alone, action)[0]
-    assert np.array_equal(hjbppo.restore_envs(restored, hjbppo.envs_state(alone, obs)), obs)
+    assert np.array_equal(hjbppo.restore_envs(restored, hjbppo.envs_state(alone, obs), 99), obs)
     for t, action in enumerate(actions[137:]):
         for name, a, b in zip(("obs", "next_obs", "rewards", "terminated", "truncated", "ended"),
                               hjbppo.step_envs(alone, action), hjbppo.step_envs(restored, action)):

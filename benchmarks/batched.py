@@ -304,7 +304,8 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
         batch_run.update(update=ckpt["update"], global_step=ckpt["global_step"], failed=ckpt["failed"])
         for g, state in zip(generators, ckpt["generators"]):
             g.set_state(state)
-        batch_run["obs"] = np.stack([hjbppo.restore_envs(e, state) for e, state in zip(envs, ckpt["envs"])])
+        batch_run["obs"] = np.stack([hjbppo.restore_envs(e, state, a.seed + ckpt["global_step"])
+                                     for e, state, a in zip(envs, ckpt["envs"], seed_args)])
         print(f"resuming {ours.run_dir} at update {ckpt['update']}, step {ckpt['global_step']}")
     elif not os.path.isdir(ours.run_dir):
         hjbppo.make_run_dir(ours.run_dir, "--run-dir")
