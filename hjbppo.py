@@ -73,9 +73,10 @@ def compute_gae(rewards, values, next_values, terminations, truncations, gamma, 
 
 
 def hjb_residual(value, x, next_obs, rewards, gamma, dt, create_graph=True):  # HJBPPO
-    # Eq. (6) inside the square, in both forms, from the critic's V(x) and one exact grad_x V (x must be the leaf  # HJBPPO
-    # that V was computed from). Both are -rho V + r + grad_x V . f with f = (x' - x) / dt: the paper form reads  # HJBPPO
-    # rho = -ln(gamma) and r = R per second, the consistent one per step (rho = -ln(gamma) / dt, r = R / dt).  # HJBPPO
+    # Eq. (6) inside the square, in both forms, from the critic's V(x) and one exact grad_x V (x must be  # HJBPPO
+    # the leaf that V was computed from). Both are -rho V + r + grad_x V . f with f = (x' - x) / dt: the  # HJBPPO
+    # paper form reads rho = -ln(gamma) and r = R per second, the consistent one per step  # HJBPPO
+    # (rho = -ln(gamma) / dt, r = R / dt).  # HJBPPO
     #     paper:       V(x) ln(gamma)      + R      + grad_x V(x) . (x' - x) / dt     (eq. 6 as printed)  # HJBPPO
     #     consistent:  V(x) ln(gamma) / dt + R / dt + grad_x V(x) . (x' - x) / dt  # HJBPPO
     # create_graph=True keeps grad_x V differentiable in the critic's parameters (a double backward).  # HJBPPO
@@ -215,8 +216,9 @@ def train(args):
 
 
 def collect_rollout(envs, agent, obs, eps, stop=None):
-    """Algorithm 1, line 3: T steps of a_t = mu(x_t) + sigma eps_t, eps [T, N, A]. Returns the rollout (numpy [T, N, ...],
-    next_obs the real x_{t+1}; None if `stop` got set), the next obs, and each ended episode's (step, return, length)."""
+    """Algorithm 1, line 3: T steps of a_t = mu(x_t) + sigma eps_t, eps [T, N, A]. Returns the rollout (numpy
+    [T, N, ...], next_obs the real x_{t+1}; None if `stop` got set), the next obs, and each ended episode's (step,
+    return, length)."""
     T, N, act_dim = eps.shape
     noise = (agent.actor_logstd.exp() * eps).detach().cpu().numpy()
     policy_mean, space = numpy_policy_mean(agent), envs["envs"][0].action_space
@@ -394,9 +396,11 @@ def check_args(args):
         "num_envs", "num_steps", "update_epochs", "minibatch_size", "total_timesteps", "torch_threads", "learning_rate",
         "critic_learning_rate", "max_grad_norm", "eval_episodes")]
     rules += [(n, getattr(args, n) >= 0, "be >= 0") for n in ("checkpoint_every", "clip_coef", "vf_coef", "ent_coef")]
-    rules += [("gamma", 0 < args.gamma <= 1, "lie in (0, 1]"), ("gae_lambda", 0 <= args.gae_lambda <= 1, "lie in [0, 1]")]
+    rules += [("gamma", 0 < args.gamma <= 1, "lie in (0, 1]"),
+              ("gae_lambda", 0 <= args.gae_lambda <= 1, "lie in [0, 1]")]
     rules += [(n, math.isfinite(v), "be finite") for n, v in vars(args).items() if isinstance(v, float)]
-    rules += [("lambda_hjb", args.lambda_hjb >= 0, "be >= 0"), ("dt", args.dt is None or args.dt > 0, "be positive")]  # HJBPPO
+    rules += [("lambda_hjb", args.lambda_hjb >= 0, "be >= 0")]  # HJBPPO
+    rules += [("dt", args.dt is None or args.dt > 0, "be positive")]  # HJBPPO
     rules += [("minibatch_size", args.minibatch_size <= batch, f"not exceed the rollout ({batch} steps)"),
               ("total_timesteps", args.total_timesteps >= batch, f"be at least one rollout ({batch} steps)"),
               ("seed", 0 <= args.seed <= top, f"lie in [0, {top}] (NumPy's seeds are 32-bit; env seeds add the step)")]
@@ -784,7 +788,8 @@ def load_file(path, need):  # a checkpoint (need="checkpoint"), or a model or ch
 def evaluate(agent, env_id, episodes, seed, video_dir=None):  # returns of u(x) = mu(x), videos to video_dir
     env = make_env(env_id, **({"render_mode": "rgb_array"} if video_dir else {}))
     if video_dir:
-        env = gym.wrappers.RecordVideo(env, video_dir, lambda _: True, name_prefix=f"eval-seed{seed}", disable_logger=True)
+        env = gym.wrappers.RecordVideo(env, video_dir, lambda _: True, name_prefix=f"eval-seed{seed}",
+                                       disable_logger=True)
     low, high, returns, device = env.action_space.low, env.action_space.high, [], agent.obs_mean.device
     with torch.no_grad():
         for i in range(episodes):
