@@ -2,10 +2,11 @@
 The only change to PPO is the critic loss (Algorithm 1, line 8), J(phi) = 0.5 MSE_u + lambda_HJB MSE_f, where MSE_f
 (eq. 6) is the mean squared HJB residual V(x_t) ln(gamma) + R_t + grad_x V(x_t) . (x_{t+1} - x_t) / dt, grad_x V by
 autograd. `--lambda-hjb 0` is plain PPO. Equation numbers are the paper's. Deleting the lines tagged HJBPPO leaves a
-working PPO. Top to bottom: the math, the networks, `train` (Algorithm 1) and its steps; then plumbing (no math)."""
+working PPO. Top to bottom: the math, the networks, `train` (Algorithm 1) and its steps; then plumbing (no learning)."""
 import argparse
 import contextlib
 import csv
+import errno
 import importlib.metadata
 import importlib.util
 import io
@@ -26,24 +27,16 @@ import numpy as np
 import torch
 from torch import nn
 
-# Quiet: check_args notes v4's deprecation; a failed video write, or TensorBoard's (raised again in train), is one line
-warnings.filterwarnings("ignore", r".*(is out of date|Unable to save last video)")
-threading.excepthook = lambda a: type(a.thread).__name__ == "_AsyncWriterThread" or threading.__excepthook__(a)
-
 PAPER_LAMBDA_HJB = {"Ant-v4": 0.1, "HalfCheetah-v4": 0.1, "Humanoid-v4": 1e-4, "HumanoidStandup-v4": 1.0,  # HJBPPO
                     "InvertedPendulum-v4": 1e-4, "InvertedDoublePendulum-v4": 1e-3, "Reacher-v4": 1.0,  # HJBPPO
                     "Swimmer-v4": 1e-4, "Hopper-v4": 0.1, "Walker2d-v4": 0.1}  # HJBPPO: Table 2
 FORMAT = "hjbppo-1"  # tag inside every checkpoint/model file, so a foreign file is recognised
+PROGRAM = os.path.splitext(os.path.basename(__file__))[0]  # names the default run directories
 TIMING_COLUMNS = ("sps", "rollout_s", "update_s")
 PROGRESS_COLUMNS = ("update", "global_step", *TIMING_COLUMNS, "episodic_return", "mse_u",
                     "mse_f", "mse_f_paper", "mse_f_consistent",  # HJBPPO: the trained form's MSE_f, and both forms
                     "policy_loss", "entropy", "approx_kl", "clipfrac", "explained_variance", "learning_rate",
                     "grad_norm_actor", "grad_norm_critic", "clip_scale_actor", "clip_scale_critic")
-
-
-def fail(message, code=2):
-    print(f"hjbppo.py: error: {message}", file=sys.stderr)  # one line that says what to change; no traceback
-    raise SystemExit(code)
 
 
 # ----------------------------------------------------------------------------- the math (also on [K, B, ...]: K seeds)
@@ -73,10 +66,9 @@ def compute_gae(rewards, values, next_values, terminations, truncations, gamma, 
 
 
 def hjb_residual(value, x, next_obs, rewards, gamma, dt, create_graph=True):  # HJBPPO
-    # Eq. (6) inside the square, in both forms, from the critic's V(x) and one exact grad_x V (x must be  # HJBPPO
-    # the leaf that V was computed from). Both are -rho V + r + grad_x V . f with f = (x' - x) / dt: the  # HJBPPO
-    # paper form reads rho = -ln(gamma) and r = R per second, the consistent one per step  # HJBPPO
-    # (rho = -ln(gamma) / dt, r = R / dt).  # HJBPPO
+    # Eq. (6) inside the square, in both forms, from V(x) and one exact grad_x V (x: the leaf V came from).  # HJBPPO
+    # Both are -rho V + r + grad_x V . f with f = (x' - x) / dt: the paper form reads rho = -ln(gamma) and  # HJBPPO
+    # r = R per second, the consistent one per step (rho = -ln(gamma) / dt, r = R / dt).  # HJBPPO
     #     paper:       V(x) ln(gamma)      + R      + grad_x V(x) . (x' - x) / dt     (eq. 6 as printed)  # HJBPPO
     #     consistent:  V(x) ln(gamma) / dt + R / dt + grad_x V(x) . (x' - x) / dt  # HJBPPO
     # create_graph=True keeps grad_x V differentiable in the critic's parameters (a double backward).  # HJBPPO
@@ -94,19 +86,19 @@ def clipped_surrogate_loss(new_logprob, old_logprob, advantages, clip_coef):
 
 
 def clip_gradients(params, max_norm, mode):
-    """Scales the gradients of params = [actor's, critic's] (each [P], or [K, P] for K seeds) to a norm of at most
-    max_norm, as torch's clip_grad_norm_ does (max_norm / (norm + 1e-6), at most 1): one norm over both networks
-    (joint, as SB3), or each network's own (apart: Algorithm 1's two steps, lines 7 and 9). Returns each network's
-    norm before the clip and the factor applied to it, both [2] (or [2, K])."""
+    """Scales the gradients of params = [actor's, critic's] (each [P], or [K, P] for K seeds) as clip_grad_norm_ does,
+    by min(1, max_norm / (norm + 1e-6)): one norm over both networks (joint, as SB3), or each network's own (apart:
+    Algorithm 1's two steps, lines 7 and 9). Returns each network's norm before the clip and its factor (logged)."""
     norms = torch.stack([torch.linalg.vector_norm(p.grad, dim=-1) for p in params])
     total = torch.linalg.vector_norm(norms, dim=0, keepdim=True) if mode == "joint" else norms
     scales = (max_norm / (total + 1e-6)).clamp(max=1.0).expand_as(norms)
     for p, scale in zip(params, scales):
         p.grad.mul_(scale.unsqueeze(-1))
-    return norms, scales
+    names = ("grad_norm_actor", "grad_norm_critic", "clip_scale_actor", "clip_scale_critic")
+    return dict(zip(names, (*norms, *scales)))
 
 
-def ppo_hjb_loss(agent, mb, args):
+def minibatch_loss(agent, mb, args):
     """Algorithm 1, lines 5-9 on a minibatch: L_clip + vf_coef MSE_u + lambda_HJB MSE_f - ent_coef H; its parts too."""
     adv = mb["advantages"]
     if args.norm_adv:
@@ -119,9 +111,6 @@ def ppo_hjb_loss(agent, mb, args):
     hjb = hjb_residual(new_value, x, mb["next_obs"], mb["rewards"], args.gamma, args.dt,  # HJBPPO: eq. (6)
                        create_graph=args.lambda_hjb > 0)  # HJBPPO: at lambda_hjb = 0 the residual is only logged
     mse_u = (new_value - mb["returns"]).pow(2)  # eq. (8): MSE_u, with the lambda-return target (README)
-    if args.clip_vloss:
-        v_clipped = mb["values"] + (new_value - mb["values"]).clamp(-args.clip_coef, args.clip_coef)
-        mse_u = torch.max(mse_u, (v_clipped - mb["returns"]).pow(2))
     parts = {"mse_u": mse_u.mean(-1), "policy_loss": pg_loss}
     parts["mse_f"] = hjb[args.hjb_form].pow(2).mean(-1)  # HJBPPO: MSE_f of the trained form
     # Algorithm 1, line 8: J(phi) = 0.5 MSE_u + lambda_HJB MSE_f (vf_coef = 0.5), added to L_clip as in SB3
@@ -177,26 +166,25 @@ def train(args):
     torch.set_num_threads(args.torch_threads)
     envs = make_envs(args)  # validates env id and spaces before anything is written
     dt = args.dt or getattr(envs["envs"][0].unwrapped, "dt", None)  # HJBPPO: the time step of eq. (6)
-    args.dt = float(dt) if dt else fail(f"{args.env_id} has no env.unwrapped.dt; pass its time step with --dt")  # HJBPPO
+    if not dt:  # HJBPPO
+        fail(f"{args.env_id} has no env.unwrapped.dt; pass its time step with --dt")  # HJBPPO
+    args.dt = float(dt)  # HJBPPO
     T, N, act_dim = args.num_steps, args.num_envs, envs["envs"][0].action_space.shape[0]
-    random.seed(args.seed), np.random.seed(args.seed), torch.manual_seed(args.seed)  # a resume restores them
+    random.seed(args.seed)  # and NumPy's and torch's generators; a resume restores them
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
     agent = Agent(envs["envs"][0].observation_space.shape[0], act_dim, args.norm_obs).to(args.device)
     optimizer = make_optimizer(agent, args)
-    run = open_run(args, envs, agent, optimizer)  # run["stop"] is set by the first SIGINT/SIGTERM
+    run = open_run(args, envs, agent, optimizer)  # run["stop"]: set by a SIGINT/SIGTERM, checked after each update
     obs = run["obs"]  # the reset envs' first obs, or a resumed run's envs as its checkpoint left them
     with write_errors_in_one_line(run):  # a full disk: one line, the last checkpoint intact
         while run["update"] < run["num_updates"] and not run["stop"].is_set():
-            for group, lr in zip(optimizer.param_groups, (args.learning_rate, args.critic_learning_rate)):
-                group["lr"] = (1.0 - run["update"] / run["num_updates"] if args.anneal_lr else 1.0) * lr
             t0 = time.time()
             # line 3: run pi_theta for T steps, a_t = mu(x_t) + sigma * eps_t
             eps = torch.randn((T, N, act_dim), device=args.device)
-            rollout, obs, episodes = collect_rollout(envs, agent, obs, eps, run["stop"])
-            if rollout is None:  # a signal arrived mid-rollout: the checkpoint holds the state before it
-                break
-            rewards = normalize_rewards(rollout, run, args.gamma) if args.norm_reward else None
+            rollout, obs, episodes = collect_rollout(envs, agent, obs, eps)
             # line 4: advantages A_t (GAE) and the lambda-return targets of MSE_u, as one flat batch
-            batch = compute_advantages(agent, rollout, args, rewards)
+            batch = compute_advantages(agent, rollout, args)
             rollout_s, t0 = time.time() - t0, time.time()
             # lines 5-9: epochs of minibatch steps on L_clip + 0.5 MSE_u + lambda_HJB MSE_f
             perms = [torch.randperm(T * N, device=args.device) for _ in range(args.update_epochs)]
@@ -209,16 +197,15 @@ def train(args):
                 fail(f"a loss became non-finite at update {run['update']} ({losses}); lower --learning-rate"
                      + " or --lambda-hjb"  # HJBPPO
                      + f". Logs so far are in {run['dir']}", code=1)
-            run["boundary"] = boundary_state(run, obs)  # what a checkpoint holds besides the networks and optimizer
-            if (args.checkpoint_every and run["update"] % args.checkpoint_every == 0) or run["update"] == run["num_updates"]:
-                checkpoint(run, args)
-        return close_run(run, args, agent)
+            every = args.checkpoint_every or run["num_updates"]  # 0: only at the end (and on signals)
+            if run["update"] % every == 0 or run["update"] == run["num_updates"] or run["stop"].is_set():
+                checkpoint(run, args, obs)
+        return close_run(run, args, agent, obs)
 
 
-def collect_rollout(envs, agent, obs, eps, stop=None):
+def collect_rollout(envs, agent, obs, eps):
     """Algorithm 1, line 3: T steps of a_t = mu(x_t) + sigma eps_t, eps [T, N, A]. Returns the rollout (numpy
-    [T, N, ...], next_obs the real x_{t+1}; None if `stop` got set), the next obs, and each ended episode's (step,
-    return, length)."""
+    [T, N, ...], next_obs the real x_{t+1}), the next obs, and each ended episode's (step, return, length)."""
     T, N, act_dim = eps.shape
     noise = (agent.actor_logstd.exp() * eps).detach().cpu().numpy()
     policy_mean, space = numpy_policy_mean(agent), envs["envs"][0].action_space
@@ -232,16 +219,14 @@ def collect_rollout(envs, agent, obs, eps, stop=None):
         obs, ro["next_obs"][t], ro["rewards"][t], ro["terminations"][t], ro["truncations"][t], ended = step_envs(
             envs, np.clip(ro["actions"][t], space.low, space.high))
         episodes += [((t + 1) * N, episodic_return, length) for episodic_return, length in ended]
-        if stop is not None and stop.is_set():
-            return None, obs, episodes
     return ro, obs, episodes
 
 
-def compute_advantages(agent, ro, args, rewards=None):
+def compute_advantages(agent, ro, args):
     """Algorithm 1, line 4: V(x_t), V(x_{t+1}), old log-probabilities and GAE; the flat batch [T * N, ...] to sample."""
     T, N = ro["rewards"].shape
     flat = {k: torch.from_numpy(ro[k]).to(args.device).reshape(T * N, -1) for k in ("obs", "next_obs", "actions")}
-    rewards = torch.from_numpy(ro["rewards"]) if rewards is None else rewards
+    rewards = torch.from_numpy(ro["rewards"])
     with torch.no_grad():
         values = agent.value(flat["obs"]).cpu().reshape(T, N)
         next_values = agent.value(flat["next_obs"]).cpu().reshape(T, N)
@@ -250,24 +235,25 @@ def compute_advantages(agent, ro, args, rewards=None):
                                       torch.from_numpy(ro["truncations"]), args.gamma, args.gae_lambda)
     batch = {k: v.to(args.device).reshape(-1) for k, v in (("advantages", advantages), ("returns", returns),
                                                             ("values", values))}
-    batch["rewards"] = rewards.to(args.device).reshape(-1)  # HJBPPO: R_t of eq. (6)
-    return {**flat, "logprobs": logprobs, **batch}
+    batch["rewards"], batch["next_obs"] = rewards.to(args.device).reshape(-1), flat["next_obs"]  # HJBPPO: eq. (6)
+    return {"obs": flat["obs"], "actions": flat["actions"], "logprobs": logprobs, **batch}
 
 
 def update_networks(agent, optimizer, batch, perms, args):
-    """Algorithm 1, lines 5-9: minibatch Adam steps on ppo_hjb_loss per epoch's permutation, as SB3; mean losses."""
+    """Algorithm 1, lines 5-9: minibatch Adam steps on minibatch_loss per epoch's permutation, as SB3; mean losses."""
     batch_size, mbs = len(batch["obs"]), args.minibatch_size
     flat_params = [p for group in optimizer.param_groups for p in group["params"]]
     losses, new_logprobs = [], torch.zeros((len(perms), batch_size), dtype=batch["logprobs"].dtype, device=args.device)
     for epoch, perm in enumerate(perms):
         shuffled = {k: v[perm] for k, v in batch.items()}  # one gather per epoch; minibatches are views
         for start in range(0, batch_size, mbs):
-            loss, parts, new_logprob = ppo_hjb_loss(agent, {k: v[start:start + mbs] for k, v in shuffled.items()}, args)
+            loss, parts, new_logprob = minibatch_loss(agent, {k: v[start:start + mbs] for k, v in shuffled.items()},
+                                                      args)
             optimizer.zero_grad(set_to_none=False)  # the grads stay views into make_optimizer's buffers
             loss.backward()
-            norms, scales = clip_gradients(flat_params, args.max_grad_norm, args.clip_grad)
+            clipped = clip_gradients(flat_params, args.max_grad_norm, args.clip_grad)
             optimizer.step()
-            losses.append({**parts, **clip_record(norms, scales)})
+            losses.append({**parts, **clipped})
             new_logprobs[epoch, perm[start:start + mbs]] = new_logprob.detach()
     if args.norm_obs:  # frozen during the update above; refreshed for the next rollout
         agent.obs_mean, agent.obs_var, agent.obs_count = update_running_moments(
@@ -287,26 +273,28 @@ def mean_losses(losses):
     return means
 
 
-def normalize_rewards(ro, run, gamma):  # --norm-reward, as SB3's VecNormalize: R / std of the discounted return
-    returns = np.zeros_like(ro["rewards"])
-    for t in range(len(returns)):
-        returns[t] = run["discounted"] = run["discounted"] * gamma + ro["rewards"][t]
-        run["discounted"][ro["terminations"][t] | ro["truncations"][t]] = 0.0
-    run["ret_moments"] = update_running_moments(*run["ret_moments"], torch.from_numpy(returns).reshape(-1))
-    return torch.from_numpy(ro["rewards"]) * torch.rsqrt(run["ret_moments"][1] + 1e-8)
+def update_running_moments(mean, var, count, batch):  # --norm-obs: merge a batch in (Chan et al.'s formula)
+    b, n = batch.double(), batch.shape[0]
+    total, delta = count + n, b.mean(0) - mean.double()
+    new_var = (var.double() * count + b.var(0, unbiased=False) * n + delta**2 * count * n / total) / total
+    return (mean.double() + delta * n / total).to(mean.dtype), new_var.to(var.dtype), total
 
 
-# ----------------------------------------------------------------------------- plumbing (no math below)
+# ----------------------------------------------------------------------------- plumbing (no learning below)
+def fail(message, code=2):  # one line that says what to change; no traceback
+    print(f"{os.path.basename(__file__)}: error: {message}", file=sys.stderr)
+    raise SystemExit(code)
+
 def parse_args(argv=None):
     """The flags given (parsed once) over the defaults, or with --resume over the run's saved arguments."""
-    p = argparse.ArgumentParser(description="HJBPPO (lambda-hjb > 0) or PPO (lambda-hjb 0) on a Gymnasium Box env.",
-                                argument_default=argparse.SUPPRESS, allow_abbrev=False)  # a flag not given is absent
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], argument_default=argparse.SUPPRESS,
+                                allow_abbrev=False)  # a flag not given is absent
     p.error = lambda message: fail(f"{message} (python {os.path.basename(__file__)} --help lists the flags)")
     defaults = {}
 
-    def a(flag, default, help, **kwargs):
+    def a(flag, default, help, group=p, **kwargs):
         defaults[flag[2:].replace("-", "_")] = default
-        p.add_argument(flag, help=f"{help} (default: {default})", **kwargs)
+        group.add_argument(flag, help=f"{help} (default: {default})", **kwargs)
     a("--env-id", "Reacher-v4", "Gymnasium id with Box observations and actions")
     a("--total-timesteps", 1_000_000, "paper: 1M (10M on some tasks)", type=integer)
     a("--num-envs", 1, "parallel envs (SB3 default)", type=integer)
@@ -322,68 +310,45 @@ def parse_args(argv=None):
     a("--hjb-form", "paper", "paper: eq. (6) as printed", choices=("paper", "consistent"))  # HJBPPO
     a("--dt", None, "env time step of eq. (6); None: env.unwrapped.dt", type=float)  # HJBPPO
     a("--clip-coef", 0.2, "SB3 default: clip range epsilon", type=float)
-    a("--clip-vloss", False, "clip the value loss as CleanRL does (SB3 default: off)", action="store_true")
     a("--ent-coef", 0.0, "SB3 default", type=float)
     a("--vf-coef", 0.5, "SB3 default; gives Algorithm 1's 0.5 * MSE_u", type=float)
     a("--max-grad-norm", 0.5, "SB3 default", type=float)
     a("--clip-grad", "joint", "joint: one norm over actor and critic (SB3); apart: each network's own (Algorithm 1, "
       "lines 7 and 9)", choices=("joint", "apart"))
     a("--norm-adv", True, "SB3 default: per-minibatch", action=argparse.BooleanOptionalAction)
-    a("--anneal-lr", False, "linear learning-rate decay to 0 (SB3 default: constant)", action="store_true")
     a("--norm-obs", False, "running observation normalisation inside the networks", action="store_true")
-    a("--norm-reward", False, "scale rewards by the std of the discounted return", action="store_true")
-    a("--torch-threads", 1, "torch's CPU threads: small MLPs run fastest on one", type=integer)
-    a("--device", "cpu", "torch device of the networks, e.g. cuda (the envs run on the CPU)")
-    a("--run-dir", "runs", "parent folder of the run directories")
-    a("--exp-name", "hjbppo", "part of the default --run-name")
-    a("--run-name", None, "run directory in --run-dir; None: <env>__<exp-name>__<seed>__<unix time>")
+    a("--torch-threads", 1, "torch's CPU threads (this project: small MLPs run fastest on one)", type=integer)
+    a("--device", "cpu", "torch device of the networks, e.g. cuda (this project: the envs run on the CPU)")
+    a("--run-dir", "runs", "parent folder of the run directories (CleanRL's layout)")
+    a("--run-name", None, f"run directory in --run-dir; None: <env>__{PROGRAM}__<seed>__<unix time>")
     a("--save-model", True, "write model.pt at the end", action=argparse.BooleanOptionalAction)
     a("--capture-video", False, "record the evaluation episodes to <run>/videos/ as MP4", action="store_true")
-    a("--track", False, "log to Weights & Biases, as CleanRL does (pip install wandb)", action="store_true")
-    a("--wandb-project-name", "hjbppo", "W&B project")
-    a("--wandb-entity", None, "W&B team or user; None: your default")
     a("--eval-episodes", 10, "deterministic episodes u(x) = mu(x) at the end / with --eval", type=integer)
     a("--checkpoint-every", 50, "updates between checkpoints (0: at the end and on signals)", type=integer)
-    a("--resume", None, "continue a run in its own directory", metavar="RUN_DIR_OR_CHECKPOINT")
-    a("--eval", None, "evaluate a saved policy; no training", metavar="RUN_DIR_OR_MODEL")
+    only_one = p.add_mutually_exclusive_group()
+    a("--resume", None, "continue a run in its own directory", only_one, metavar="RUN_DIR_OR_CHECKPOINT")
+    a("--eval", None, "evaluate a saved policy; no training", only_one, metavar="RUN_DIR_OR_MODEL")
     given = vars(p.parse_args(argv))
-    if "resume" in given and "eval" in given:
-        fail("--resume and --eval exclude each other")
     args = argparse.Namespace(**{**defaults, **given})
-    if args.resume:  # the run's saved arguments; only --total-timesteps may change
+    if args.resume:  # the arguments the run was last started with (its config.json); only --total-timesteps may change
         args.resume = args.resume if os.path.isdir(args.resume) else os.path.dirname(args.resume) or "."
-        saved = saved_args(args.resume)
+        try:
+            with open(os.path.join(args.resume, "config.json")) as f:
+                saved = json.load(f)["args"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            fail(f"cannot read {args.resume}/config.json ({type(e).__name__}); pass a run directory this program wrote")
         for k, v in given.items():
             if k not in ("resume", "total_timesteps") and saved.get(k) != v:
                 fail(f"--{k.replace('_', '-')} {v} contradicts the resumed run's {saved.get(k)}; drop the flag")
         total = given.get("total_timesteps", saved["total_timesteps"])
-        if os.path.exists(os.path.join(args.resume, "eval.json")) and total <= saved["total_timesteps"]:
-            fail(f"{args.resume} has finished its {saved['total_timesteps']} steps; pass a larger --total-timesteps to "
-                 "train it further, or --eval it")
         args = argparse.Namespace(**{**vars(args), **saved, "resume": args.resume, "total_timesteps": total})
-    if args.eval and not args.eval_episodes > 0:
-        fail(f"--eval-episodes must be positive, got {args.eval_episodes}")
-    return args if args.eval else check_machine(check_args(args))
+    return check_args(args) if args.eval else check_machine(check_args(args))
 
-
-def integer(text):  # argparse type: 1000000, 1_000_000 and 1e6 alike; 1.5 is refused
-    try:
-        return int(text)
-    except ValueError:
-        value = float(text)  # not a number at all: argparse reports the ValueError
+def integer(text):  # argparse type: 1000000, 1_000_000 and 1e6 alike (exact below 2**53); 1.5 is refused
+    value = float(text)  # not a number at all: argparse reports the ValueError
     if not value.is_integer():
         raise argparse.ArgumentTypeError(f"{text} is not a whole number")
     return int(value)
-
-
-def saved_args(run_dir):  # the arguments a run was last started with (its config.json)
-    try:
-        with open(os.path.join(run_dir, "config.json")) as f:
-            return json.load(f)["args"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        fail(f"cannot read the arguments of {run_dir} from its config.json ({type(e).__name__}); pass the directory "
-             "of a run that hjbppo.py wrote")
-
 
 def check_args(args):
     task = args.env_id[:-1] + "4" if args.env_id.endswith("-v5") else args.env_id  # HJBPPO: v5 is the same robot
@@ -411,31 +376,36 @@ def check_args(args):
         fail(f"{os.path.join(args.run_dir, args.run_name)} exists; pick another --run-name or --resume it")
     return args
 
-
-def check_machine(args):  # what the machine must offer (device, renderer, wandb), checked before anything is written
+def check_machine(args):  # what the machine must offer (device, renderer), checked before anything is written
     try:
         torch.zeros(1, device=args.device)
     except Exception as e:  # an unknown device string, or a torch built without that backend
         fail(f"--device {args.device} is not usable here ({str(e).splitlines()[0]}); use --device cpu")
-    if args.track and importlib.util.find_spec("wandb") is None:
-        fail("--track logs to Weights & Biases, which is not installed: pip install wandb")
-    if args.capture_video:
+    if args.capture_video:  # the renderer, tried now rather than once training has ended
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless MuJoCo; read when mujoco is first imported
         try:
             import moviepy  # noqa: F401  (RecordVideo writes MP4 through it)
-            env = make_env(args.env_id, render_mode="rgb_array")
-            env.reset(seed=0), env.render(), env.close()
+            (env := make_env(args.env_id, render_mode="rgb_array")).reset(seed=0)
+            env.render()
         except Exception as e:
             fail(f"--capture-video cannot render {args.env_id} ({type(e).__name__}: {str(e).splitlines()[0][:80]}); "
-                 "install moviepy and libegl1 (MUJOCO_GL=egl) or libosmesa6 (MUJOCO_GL=osmesa), see README")
-    if args.env_id.endswith("-v4") and args.env_id[:-1] + "5" in gym.envs.registry and not (args.resume or args.eval):
-        print(f"note: {args.env_id} is the paper's version; Gymnasium also has {args.env_id[:-1]}5 (docs/usage.md)")
+                 "install moviepy and libegl1 (MUJOCO_GL=egl) or libosmesa6 (MUJOCO_GL=osmesa), see docs/usage.md")
     return args
 
+def quiet_libraries():  # notes that are not the user's: Gymnasium's on v4, RecordVideo's and MuJoCo's on failures
+    def mujoco_warning(message):  # reported in one line, the v4 models' deprecated attributes
+        if "deprecated" not in message:
+            print(message, file=sys.stderr)
+    def thread_error(hook_args):  # TensorBoard's writer thread on a full disk: its next write raises it in train
+        if type(hook_args.thread).__name__ != "_AsyncWriterThread":
+            threading.__excepthook__(hook_args)
+    warnings.filterwarnings("ignore", r".*(is out of date|Unable to save last video)")
+    threading.excepthook = thread_error
+    if importlib.util.find_spec("mujoco"):
+        __import__("mujoco").set_mju_user_warning(mujoco_warning)
 
 def make_env(env_id, **kwargs):
-    if importlib.util.find_spec("mujoco"):  # its notes on the v4 models' deprecated attributes are not the user's
-        __import__("mujoco").set_mju_user_warning(lambda m: "deprecated" in m or print(m, file=sys.stderr))
+    quiet_libraries()
     try:
         env = gym.make(env_id, **kwargs)
     except gym.error.DependencyNotInstalled as e:
@@ -444,36 +414,45 @@ def make_env(env_id, **kwargs):
         fail(f"unknown environment {env_id!r} ({e}); pass a registered Gymnasium id, e.g. Reacher-v4")
     for name, space in (("action", env.action_space), ("observation", env.observation_space)):
         if not isinstance(space, gym.spaces.Box):
-            fail(f"{env_id} has a {type(space).__name__} {name} space; HJBPPO needs a continuous (Box) one")
+            fail(f"{env_id} has a {type(space).__name__} {name} space; a Gaussian policy needs a continuous (Box) one")
     return gym.wrappers.FlattenObservation(env) if len(env.observation_space.shape) != 1 else env
-
 
 def make_envs(args):  # the envs and each one's running episode return and length (see step_envs)
     return {"envs": [make_env(args.env_id) for _ in range(args.num_envs)], "returns": np.zeros(args.num_envs),
             "lengths": np.zeros(args.num_envs, dtype=int)}
 
-
 def reset_envs(envs, seed):  # as SyncVectorEnv.reset(seed=seed): env i is seeded with seed + i
     envs["returns"][:], envs["lengths"][:] = 0.0, 0
     return np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs["envs"])])
 
+def step_envs(envs, actions):
+    """Speed trick for gym.vector.SyncVectorEnv (SAME_STEP autoreset) in gym.wrappers.vector.RecordEpisodeStatistics:
+    the obs to act on next, the real x_{t+1} (at an episode's end its final obs, not the reset obs: that jump is no
+    dynamics), rewards, terminated, truncated, and the ended episodes' (return, length)."""
+    steps = [env.step(action) for env, action in zip(envs["envs"], actions)]
+    next_obs, rewards, terminated, truncated = (np.array([step[i] for step in steps]) for i in range(4))
+    envs["returns"] += rewards
+    envs["lengths"] += 1
+    ended = np.flatnonzero(terminated | truncated)
+    episodes = [(float(envs["returns"][i]), int(envs["lengths"][i])) for i in ended]
+    envs["returns"][ended], envs["lengths"][ended] = 0.0, 0
+    obs = next_obs.copy()
+    for i in ended:
+        obs[i] = envs["envs"][i].reset()[0]
+    return obs, next_obs, rewards, terminated, truncated, episodes
 
 def envs_state(envs, obs):
-    """All that the envs' next steps depend on, for an exact resume: each env's mjData arrays (MuJoCo's simulation
-    state, and the quantities derived from it, which some tasks read before they step) and time, its RNG and its
-    time limit's count; each episode's return and length so far; the obs to act on next. An env that is not
-    MuJoCo's has no state here: a resume starts it on a fresh episode."""
+    """All the envs' next steps depend on, for an exact resume: each MuJoCo env's mjData arrays (including what some
+    tasks read before they step), time, RNG and time-limit count; the episodes so far; the obs to act on next."""
     states = []
     for env in envs["envs"]:
-        data, limit = getattr(env.unwrapped, "data", None), time_limit(env)
-        arrays = None if data is None else {
-            k: v.tobytes() for k in dir(data) if isinstance(v := getattr(data, k), np.ndarray) and v.size}
-        states.append({"mjdata": arrays, "time": getattr(data, "time", None),
-                       "rng": env.unwrapped.np_random.bit_generator.state,
-                       "elapsed_steps": limit and limit._elapsed_steps})
+        data = getattr(env.unwrapped, "data", None)
+        states.append({"mjdata": None if data is None else {
+            k: v.tobytes() for k in dir(data) if isinstance(v := getattr(data, k), np.ndarray) and v.size},
+            "time": getattr(data, "time", None), "rng": env.unwrapped.np_random.bit_generator.state,
+            "elapsed_steps": env.get_wrapper_attr("_elapsed_steps")})  # TimeLimit's count
     return {"obs": torch.from_numpy(obs.copy()), "returns": torch.from_numpy(envs["returns"].copy()),
             "lengths": torch.from_numpy(envs["lengths"].copy()), "envs": states}
-
 
 def restore_envs(envs, state, seed):  # envs_state's inverse; returns the obs to act on next
     obs = state["obs"].numpy().copy()
@@ -483,45 +462,13 @@ def restore_envs(envs, state, seed):  # envs_state's inverse; returns the obs to
             obs[i], envs["returns"][i], envs["lengths"][i] = env.reset(seed=seed + i)[0], 0.0, 0
             continue
         env.reset()  # Gymnasium's order check; all that it changes is then overwritten
-        data = env.unwrapped.data
-        for k, v in saved["mjdata"].items():
-            if (array := getattr(data, k)).nbytes == len(v):  # the rest (contacts, constraints) is redone in each step
+        for k, v in saved["mjdata"].items():  # the arrays of another size (contacts, constraints) are redone each step
+            if (array := getattr(env.unwrapped.data, k)).nbytes == len(v):
                 array[...] = np.frombuffer(v, array.dtype).reshape(array.shape)
-        data.time = saved["time"]
+        env.unwrapped.data.time = saved["time"]
         env.unwrapped.np_random.bit_generator.state = saved["rng"]
-        if time_limit(env):
-            time_limit(env)._elapsed_steps = saved["elapsed_steps"]
+        env.set_wrapper_attr("_elapsed_steps", saved["elapsed_steps"])
     return obs
-
-
-def time_limit(env):  # the TimeLimit wrapper of a gym.make env, if it has one
-    while not isinstance(env, gym.wrappers.TimeLimit):
-        env = getattr(env, "env", None)
-        if env is None:
-            return None
-    return env
-
-
-def step_envs(envs, actions):
-    """Speed trick for gym.vector.SyncVectorEnv (SAME_STEP autoreset) in gym.wrappers.vector.RecordEpisodeStatistics,
-    whose bookkeeping costs as much as MuJoCo's step: each env steps directly, and one whose episode ends reports its
-    return and length and resets. Returns (obs to act on next, the real x_{t+1}, rewards, terminated, truncated, the
-    ended episodes' (return, length) in env order). At an episode's end x_{t+1} is the final obs, not the reset obs,
-    which in GAE or eq. (6) would be a jump the dynamics never made."""
-    n = len(envs["envs"])
-    obs, next_obs, rewards = [None] * n, [None] * n, np.zeros(n)
-    terminated, truncated, ended = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), []
-    for i, env in enumerate(envs["envs"]):
-        next_obs[i], rewards[i], terminated[i], truncated[i], _ = env.step(actions[i])
-        obs[i] = next_obs[i]
-        envs["returns"][i] += rewards[i]
-        envs["lengths"][i] += 1
-        if terminated[i] or truncated[i]:
-            ended.append((float(envs["returns"][i]), int(envs["lengths"][i])))
-            envs["returns"][i], envs["lengths"][i] = 0.0, 0
-            obs[i], _ = env.reset()
-    return np.stack(obs), np.stack(next_obs), rewards, terminated, truncated, ended
-
 
 def make_optimizer(agent, args):  # speed trick for Adam([actor at alpha_1, critic at alpha_2], eps=1e-5)
     groups = []
@@ -534,7 +481,6 @@ def make_optimizer(agent, args):  # speed trick for Adam([actor at alpha_1, crit
         groups.append({"params": [flat], "lr": lr})
     return torch.optim.Adam(groups, eps=1e-5, fused=agent.obs_mean.device.type in ("cpu", "cuda"))
 
-
 def numpy_policy_mean(agent):  # speed trick for agent.mean(x).numpy(): ~6 us a step, not torch's ~35
     layers = [(m.weight.detach().cpu().numpy().T.copy(), m.bias.detach().cpu().numpy().copy())
               for m in agent.actor_mean if isinstance(m, nn.Linear)]
@@ -542,65 +488,50 @@ def numpy_policy_mean(agent):  # speed trick for agent.mean(x).numpy(): ~6 us a 
     scale = torch.rsqrt(agent.obs_var + 1e-8).cpu().numpy() if agent.norm_obs else 1.0
     return lambda x: numpy_mlp(x, layers, shift, scale)
 
-
 def numpy_mlp(x, layers, shift, scale):  # the actor's tanh MLP on numpy arrays (the seed-batched engine's too)
     h = (x - shift) * scale
     for weight, bias in layers[:-1]:
         h = np.tanh(h @ weight + bias)
     return h @ layers[-1][0] + layers[-1][1]
 
-
-def update_running_moments(mean, var, count, batch):  # merge a batch in (Chan et al.'s parallel formula)
-    b, n = batch.double(), batch.shape[0]
-    total, delta = count + n, b.mean(0) - mean.double()
-    new_var = (var.double() * count + b.var(0, unbiased=False) * n + delta**2 * count * n / total) / total
-    return (mean.double() + delta * n / total).to(mean.dtype), new_var.to(var.dtype), total
-
-
 def open_run(args, envs, agent, optimizer):  # directory, logs, counters, signals; on --resume, the checkpoint's
     run = {"update": 0, "global_step": 0, "num_updates": args.total_timesteps // (args.num_steps * args.num_envs),
-           "recent_returns": deque(maxlen=50), "discounted": np.zeros(args.num_envs),  # --norm-reward's state
-           "ret_moments": (torch.zeros(()), torch.ones(()), torch.zeros((), dtype=torch.float64)),
-           "envs": envs, "agent": agent, "optimizer": optimizer, "wandb": None, "stop": threading.Event()}
+           "recent_returns": deque(maxlen=50), "envs": envs, "agent": agent, "optimizer": optimizer,
+           "stop": threading.Event()}
     ckpt = load_file(args.resume, need="checkpoint") if args.resume else {}
-    if args.resume:
-        agent.load_state_dict(ckpt["agent"]), optimizer.load_state_dict(ckpt["optimizer"])
-        run.update({k: ckpt[k] for k in ("ret_moments", "update", "global_step")}, dir=args.resume)
-        if run["update"] > run["num_updates"]:
-            fail(f"{args.resume} has trained {run['global_step']} steps; --total-timesteps {args.total_timesteps} is "
-                 "fewer: pass at least that many")
+    if args.resume:  # all that checkpoint() saved
+        agent.load_state_dict(ckpt["agent"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        run.update({k: ckpt[k] for k in ("update", "global_step")}, dir=args.resume)
+        finished = run["update"] == run["num_updates"] and os.path.exists(os.path.join(args.resume, "eval.json"))
+        if run["update"] > run["num_updates"] or finished:
+            fail(f"{args.resume} has trained {run['global_step']} steps; pass a larger --total-timesteps, or --eval it")
         run["recent_returns"].extend(ckpt["recent_returns"])
-        run["discounted"] = ckpt["discounted"].numpy()
         run["obs"] = restore_envs(envs, ckpt["envs"], args.seed + run["global_step"])
-        set_rng_state(ckpt["rng"], agent.obs_mean.device)
+        rng = ckpt["rng"]
+        random.setstate(rng["python"])
+        np.random.set_state((rng["numpy"][0], np.array(rng["numpy"][1], dtype=np.uint32), *rng["numpy"][2:]))
+        torch.set_rng_state(rng["torch"])
+        if "device" in rng:
+            torch.cuda.set_rng_state(rng["device"], agent.obs_mean.device)
         print(f"resuming {run['dir']} at update {run['update']}, step {run['global_step']}")
-    else:  # a new directory, never an existing run's (a --run-name was checked free)
-        base = os.path.join(args.run_dir, args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__"
-                                                           f"{int(time.time())}")
-        candidates = [base] + [f"{base}_{i}" for i in range(1, 100)]  # a run of the same name and second: a suffix
-        run["dir"] = make_run_dir(next(d for d in candidates if not os.path.exists(d)), "--run-dir")
+    else:  # a new directory, never an existing run's
+        name = args.run_name or f"{args.env_id}__{PROGRAM}__{args.seed}__{int(time.time())}"
+        run["dir"] = make_run_dir(os.path.join(args.run_dir, name), "--run-dir")
         run["obs"] = reset_envs(envs, args.seed)
     with write_errors_in_one_line(run):  # config.json and the logs' first writes
-        open_logs(run, args, os.path.basename(__file__), resumed=bool(args.resume), wandb_id=ckpt.get("wandb_id"))
+        open_logs(run, args, os.path.basename(__file__), resumed=bool(args.resume))
     stop_on_signals(run)
-    run["boundary"] = boundary_state(run, run["obs"])  # a stop mid-rollout checkpoints this; the rollout is redone
     return run
 
-
-def stop_on_signals(run):  # a first SIGINT/SIGTERM sets run["stop"]: finish the step, checkpoint, exit; a second: now
-    def handler(signum, frame):
+def stop_on_signals(run, until="this update"):  # a first SIGINT/SIGTERM sets run["stop"]: finish `until`,
+    def handler(signum, frame):  # checkpoint and exit; a second exits at once
         if run["stop"].is_set():
             raise SystemExit(128 + signum)
         run["signal"] = signum
         run["stop"].set()
-        print(f"\n{signal.Signals(signum).name}: stopping after this step (again to quit now)", file=sys.stderr)
+        print(f"\n{signal.Signals(signum).name}: stopping after {until} (again to quit now)", file=sys.stderr)
     run["previous_handlers"] = signal.signal(signal.SIGINT, handler), signal.signal(signal.SIGTERM, handler)
-
-
-def ignore_signals():  # once a stop's checkpoint is written: exit 128 + n even if a signal lands in Python's shutdown
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, signal.SIG_IGN)
-
 
 def make_run_dir(path, flag):
     try:  # tried, not predicted: as root os.access says yes to /proc, where mkdir fails
@@ -609,8 +540,7 @@ def make_run_dir(path, flag):
         fail(f"{flag} {path} cannot be created ({e.strerror}); pick another")
     return path
 
-
-def open_logs(run, args, engine, resumed, wandb_id=None):  # config.json, TensorBoard and the CSVs
+def open_logs(run, args, engine, resumed):  # config.json, TensorBoard and the CSVs
     if resumed:
         trim_logs(run["dir"], run["update"], run["global_step"])
     config = {"args": vars(args), "engine": engine, "env_version": args.env_id[-2:]}  # a resume may extend the run
@@ -618,11 +548,6 @@ def open_logs(run, args, engine, resumed, wandb_id=None):  # config.json, Tensor
     config["versions"] = {"python": sys.version.split()[0], **{n: importlib.metadata.version(n) for n in (
         "torch", "gymnasium", "mujoco", "numpy")}}
     save_file(os.path.join(run["dir"], "config.json"), json.dumps(config, indent=2).encode())
-    if args.track:  # as CleanRL: W&B mirrors the TensorBoard scalars (its files go to ./wandb)
-        import wandb
-        run["wandb"] = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
-                                  name=os.path.basename(run["dir"]), sync_tensorboard=True, id=wandb_id,
-                                  resume="allow")  # a resume continues its W&B run: the id is in the checkpoint
     from torch.utils.tensorboard import SummaryWriter  # late: slow to import; purge_step hides redone steps
     run["writer"] = SummaryWriter(run["dir"], purge_step=run["global_step"] + 1 if resumed else None)
     for name, header in (("progress", PROGRESS_COLUMNS),
@@ -633,7 +558,6 @@ def open_logs(run, args, engine, resumed, wandb_id=None):  # config.json, Tensor
             run[name].writerow(header)
     run["start_time"], run["start_step"] = time.time(), run["global_step"]
 
-
 def trim_logs(run_dir, update, global_step):  # on resume: rows past the checkpoint, or cut short by a full disk, go
     for name, column, last in (("progress", "update", update), ("episodes", "global_step", global_step)):
         with open(path := os.path.join(run_dir, name + ".csv"), newline="") as f:
@@ -642,32 +566,17 @@ def trim_logs(run_dir, update, global_step):  # on resume: rows past the checkpo
         csv.writer(text := io.StringIO()).writerows(keep)
         save_file(path, text.getvalue().encode())
 
-
-def boundary_state(run, obs):  # all a checkpoint holds besides networks and optimizer (which change only in updates)
-    return {"update": run["update"], "global_step": run["global_step"], "ret_moments": run["ret_moments"],
-            "discounted": torch.from_numpy(run["discounted"].copy()), "recent_returns": list(run["recent_returns"]),
-            "rng": rng_state(run["agent"].obs_mean.device), "envs": envs_state(run["envs"], obs)}
-
-
-def rng_state(device):  # every generator a run draws from: Python's, NumPy's, torch's on the CPU and on the device
+def checkpoint(run, args, obs):  # at an update's end: all that the next update depends on
     name, keys, pos, has_gauss, gauss = np.random.get_state()  # as plain lists: torch.load(weights_only=True)
-    state = {"python": random.getstate(), "numpy": [name, keys.tolist(), pos, has_gauss, gauss],
-             "torch": torch.get_rng_state()}
-    return {**state, "device": torch.cuda.get_rng_state(device)} if device.type == "cuda" else state
-
-
-def set_rng_state(state, device):
-    random.setstate(state["python"]), torch.set_rng_state(state["torch"])
-    np.random.set_state((state["numpy"][0], np.array(state["numpy"][1], dtype=np.uint32), *state["numpy"][2:]))
-    if device.type == "cuda":
-        torch.cuda.set_rng_state(state["device"], device)
-
-
-def checkpoint(run, args):  # the networks, the optimizer and the state at the last update's end (run["boundary"])
+    rng = {"python": random.getstate(), "numpy": [name, keys.tolist(), pos, has_gauss, gauss],
+           "torch": torch.get_rng_state()}  # every generator a run draws from, the device's too
+    if (device := run["agent"].obs_mean.device).type == "cuda":
+        rng["device"] = torch.cuda.get_rng_state(device)
     save_file(os.path.join(run["dir"], "checkpoint.pt"), {
         "format": FORMAT, "columns": list(PROGRESS_COLUMNS), "args": vars(args), "agent": run["agent"].state_dict(),
-        "optimizer": run["optimizer"].state_dict(), "wandb_id": run["wandb"] and run["wandb"].id, **run["boundary"]})
-
+        "optimizer": run["optimizer"].state_dict(),
+        "update": run["update"], "global_step": run["global_step"], "recent_returns": list(run["recent_returns"]),
+        "rng": rng, "envs": envs_state(run["envs"], obs)})
 
 def save_file(path, data):  # via a .tmp and a rename: a failed write leaves the old file, no .tmp
     if not isinstance(data, bytes):  # serialised in memory: torch's own short write is no OSError
@@ -682,14 +591,8 @@ def save_file(path, data):  # via a .tmp and a rename: a failed write leaves the
             os.remove(path + ".tmp")
         raise OSError(e.errno, e.strerror, path) from None  # f.write's error does not name the file
 
-
-def clip_record(norms, scales):  # the clip's logged columns, from clip_gradients' [2, ...] norms and factors
-    return {"grad_norm_actor": norms[0], "grad_norm_critic": norms[1], "clip_scale_actor": scales[0],
-            "clip_scale_critic": scales[1]}
-
-
 def log_update(run, args, batch, episodes, losses, new_logprobs, entropy, learning_rate, rollout_s, update_s):
-    """A progress row, TensorBoard (and W&B) scalars and a console line; the HJB loss at any lambda, as the paper."""
+    """A progress row, TensorBoard scalars and a console line; the HJB loss at any lambda, as the paper."""
     start_step = run["global_step"] - len(batch["obs"])
     logratio = new_logprobs - batch["logprobs"]  # at each minibatch's step, as CleanRL and SB3 report them
     ratio, var_y = logratio.exp(), batch["returns"].var().item()
@@ -707,12 +610,11 @@ def log_update(run, args, batch, episodes, losses, new_logprobs, entropy, learni
            "explained_variance": float("nan") if var_y == 0 else
            1 - (batch["returns"] - batch["values"]).var().item() / var_y, "learning_rate": learning_rate}
     run["progress"].writerow([row[k] for k in PROGRESS_COLUMNS])
-    run["progress_file"].flush(), run["episodes_file"].flush()
-    tags = {k: "losses/" + k for k in ("policy_loss", "entropy", "approx_kl", "clipfrac", "explained_variance",
-                                       "grad_norm_actor", "grad_norm_critic", "clip_scale_actor", "clip_scale_critic")}
-    tags.update(learning_rate="charts/learning_rate", mse_u="losses/value_loss")
-    tags.update({k: "losses/hjb_loss" + k[5:] for k in ("mse_f", "mse_f_paper", "mse_f_consistent")})  # HJBPPO
-    for tag, value in {"charts/SPS": sps, **{tag: row[key] for key, tag in tags.items()}}.items():
+    run["progress_file"].flush()
+    run["episodes_file"].flush()
+    scalars = {"charts/SPS": sps, "charts/learning_rate": learning_rate, **{
+        "losses/" + k: row[k] for k in PROGRESS_COLUMNS[6:] if k != "learning_rate"}}  # mse_u to clip_scale_critic
+    for tag, value in scalars.items():
         run["writer"].add_scalar(tag, value, run["global_step"])
     total = run["num_updates"] * len(batch["obs"])
     print(f"update {run['update']}/{run['num_updates']} | step {run['global_step']}/{total} | {sps:.0f} SPS | "
@@ -720,36 +622,32 @@ def log_update(run, args, batch, episodes, losses, new_logprobs, entropy, learni
           f"mse_f {row['mse_f']:.4g} | "  # HJBPPO
           f"left {time.strftime('%H:%M:%S', time.gmtime((total - run['global_step']) / max(sps, 1e-9)))}", flush=True)
 
-
 @contextlib.contextmanager
-def write_errors_in_one_line(run, again=None):  # a failed write: one line naming file, cause and what to do
+def write_errors_in_one_line(run, again=None):  # a failed write: one line naming the file, the cause, what to do
     try:
         yield
-    except OSError as e:  # moviepy's has no errno, but holds ffmpeg's log, which names the file and the cause
+    except OSError as e:  # moviepy's has no errno: its text names the MP4, and ffmpeg's log the OS error
         close_files(run, after_error=True)
         video, log = str(e).partition("while writing file ")[2].partition(":\n")[::2]
-        cause = e.strerror or next((os.strerror(n) for n in range(1, 256) if os.strerror(n) in log), str(e).split("\n")[0])
-        again = again or ("resume with: " + shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run["dir"]])
-                          if os.path.exists(run["dir"] + "/checkpoint.pt") else "no checkpoint yet: start the run again")
+        cause = e.strerror or next((os.strerror(n) for n in errno.errorcode if os.strerror(n) in log), str(e)[:80])
+        resume = "resume with: " + shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run["dir"]])
+        again = again or (resume if os.path.exists(run["dir"] + "/checkpoint.pt") else "no checkpoint yet: start again")
         fail(f"cannot write {e.filename or video or 'the logs in ' + run['dir']} ({cause}); {again}", 1)
-
 
 def close_files(run, after_error=False):
     envs = run["envs"]["envs"] if run.get("envs") else []
     for f in [*envs, *filter(None, map(run.get, ("writer", "progress_file", "episodes_file")))]:  # those opened yet
         with contextlib.suppress(*[OSError] * after_error):  # after a failed write, their buffers fail again
             f.close()
-    if run.get("wandb"):  # uploads (or, offline, closes) the mirrored scalars
-        run["wandb"].finish()
     stopping = run.get("stop") is not None and run["stop"].is_set()  # our handler stays: a second signal exits 128+n
     for signum, previous in zip((signal.SIGINT, signal.SIGTERM), () if stopping else run.get("previous_handlers", ())):
         signal.signal(signum, previous)
 
-
-def close_run(run, args, agent):  # model.pt and the evaluation; after a signal, a checkpoint and exit
+def close_run(run, args, agent, obs):  # model.pt and the evaluation; after a signal, a checkpoint and exit
     if run["stop"].is_set():
-        checkpoint(run, args)  # still under our handler: a second signal now exits, the old checkpoint intact
-        ignore_signals()
+        checkpoint(run, args, obs)  # still under our handler: a second signal now exits, the old checkpoint intact
+        for signum in (signal.SIGINT, signal.SIGTERM):  # then exit 128 + n even if one lands in Python's shutdown
+            signal.signal(signum, signal.SIG_IGN)
         close_files(run)
         resume = shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run["dir"]])
         print(f"interrupted at update {run['update']}/{run['num_updates']}; checkpoint in {run['dir']}/checkpoint.pt"
@@ -760,11 +658,8 @@ def close_run(run, args, agent):  # model.pt and the evaluation; after a signal,
     videos = os.path.join(run["dir"], "videos") if args.capture_video else None
     result = write_eval(run["dir"], evaluate(agent, args.env_id, args.eval_episodes, args.seed, videos), args.seed)
     run["writer"].add_scalar("eval/mean_return", result["mean"], run["global_step"])
-    if run["wandb"] and videos:
-        run["wandb"].log({"videos/eval": [__import__("wandb").Video(f"{videos}/{f}") for f in sorted(os.listdir(videos))]})
     close_files(run)
     return run["dir"]
-
 
 def load_file(path, need):  # a checkpoint (need="checkpoint"), or a model or checkpoint (need="model")
     model, file = os.path.join(path, "model.pt"), path  # a run directory: its model if it has one, else its checkpoint
@@ -774,16 +669,10 @@ def load_file(path, need):  # a checkpoint (need="checkpoint"), or a model or ch
         data = torch.load(file, map_location="cpu", weights_only=True)
     except Exception as e:  # any way a file can fail to load (missing, truncated, not a torch file) is one error
         fail(f"cannot read {file} ({type(e).__name__}); pass a run directory or its checkpoint.pt / model.pt")
-    if not isinstance(data, dict) or data.get("format") != FORMAT or (need == "checkpoint" and "optimizer" not in data):
-        fail(f"{file} is not an hjbppo {need} file; pass a run directory, or its {need}.pt")
-    if need == "checkpoint" and "envs" not in data:
-        fail(f"{file} is an earlier hjbppo.py's checkpoint, without the envs' state that an exact resume needs; "
-             "resume it with the version that wrote it, or start the run again")
-    if need == "checkpoint" and data["columns"] != list(PROGRESS_COLUMNS):
-        fail(f"{file} is a checkpoint of another program (its progress.csv has the columns "
-             f"{','.join(data['columns'])}); resume it with the program that wrote it")
+    ours = isinstance(data, dict) and data.get("format") == FORMAT  # and a checkpoint of this program and version:
+    if not ours or need == "checkpoint" and ("optimizer" not in data or data.get("columns") != list(PROGRESS_COLUMNS)):
+        fail(f"{file} is not a {need} of this program and version; pass a run directory it wrote, or its {need}.pt")
     return {**data, "file": file}
-
 
 def evaluate(agent, env_id, episodes, seed, video_dir=None):  # returns of u(x) = mu(x), videos to video_dir
     env = make_env(env_id, **({"render_mode": "rgb_array"} if video_dir else {}))
@@ -803,7 +692,6 @@ def evaluate(agent, env_id, episodes, seed, video_dir=None):  # returns of u(x) 
     env.close()
     return returns
 
-
 def evaluate_saved(args):
     data = load_file(args.eval, need="model")
     saved, path = argparse.Namespace(**data["args"]), os.path.dirname(data["file"])
@@ -815,16 +703,17 @@ def evaluate_saved(args):
     with write_errors_in_one_line({"dir": path}, again="free space, then run the same command again"):
         return write_eval(path, evaluate(agent, saved.env_id, args.eval_episodes, args.seed, videos), args.seed)
 
-
 def write_eval(run_dir, returns, seed):
     result = {"episodes": len(returns), "seed": seed, **{k: float(getattr(np, k)(returns)) for k in (
         "mean", "std", "min", "max")}, "returns": returns}
     save_file(os.path.join(run_dir, "eval.json"), json.dumps(result, indent=2).encode())
-    print(f"deterministic eval over {len(returns)} episodes: {result['mean']:.2f} +- {result['std']:.2f} (min "
-          f"{result['min']:.2f}, max {result['max']:.2f}); written to {run_dir}/eval.json")
+    print(f"deterministic eval over {len(returns)} episodes: {result['mean']:.2f} +- {result['std']:.2f} "
+          f"(min {result['min']:.2f}, max {result['max']:.2f}); written to {run_dir}/eval.json")
     return result
-
 
 if __name__ == "__main__":
     cli_args = parse_args()
-    evaluate_saved(cli_args) if cli_args.eval else train(cli_args)
+    if cli_args.eval:
+        evaluate_saved(cli_args)
+    else:
+        train(cli_args)

@@ -10,7 +10,6 @@ import math
 import os
 import re
 import signal
-import struct
 import subprocess
 import sys
 import time
@@ -59,18 +58,31 @@ def float64_agent(obs_dim=5, act_dim=2, seed=0, norm_obs=False):
 
 
 # ----------------------------------------------------------------------------- gradients of the critic
+def numpy_critic(agent, x):
+    """V(x) written out in numpy from the agent's weights: (x - mean) / sqrt(var + 1e-8) if --norm-obs, then
+    tanh(W1 . + b1), tanh(W2 . + b2), w3 . + b3. Independent of torch's autograd and of the Agent's forward."""
+    W = [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in agent.critic if isinstance(m, torch.nn.Linear)]
+    h = (x - agent.obs_mean.numpy()) / np.sqrt(agent.obs_var.numpy() + 1e-8) if agent.norm_obs else x
+    for w, b in W[:-1]:
+        h = np.tanh(h @ w.T + b)
+    return (h @ W[-1][0].T + W[-1][1])[..., 0]
+
+
 @pytest.mark.parametrize("norm_obs", [False, True])
-def test_critic_input_gradient_matches_finite_differences(norm_obs):
+def test_the_critic_is_a_tanh_mlp_and_its_input_gradient_is_its_finite_differences(norm_obs):
+    """grad_x V as the HJB residual takes it (the transport term with f = e_i / dt, dt = 1) against central
+    differences of the numpy critic: a ReLU critic, a missing normalisation or a wrong gradient all fail."""
     agent = float64_agent(norm_obs=norm_obs)
-    x = torch.randn(7, 5, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(agent.value, (x,), eps=1e-6, atol=1e-7)
-    (grad,) = torch.autograd.grad(agent.value(x).sum(), x)
+    x = np.random.default_rng(3).normal(size=(7, 5))
+    np.testing.assert_allclose(agent.value(torch.tensor(x)).detach().numpy(), numpy_critic(agent, x), rtol=1e-12)
     h = 1e-6
     for i in range(5):
-        e = torch.zeros(5, dtype=torch.float64)
+        e = np.zeros(5)
         e[i] = h
-        fd = (agent.value(x + e) - agent.value(x - e)) / (2 * h)
-        assert torch.allclose(grad[:, i], fd, atol=1e-7)
+        fd = (numpy_critic(agent, x + e) - numpy_critic(agent, x - e)) / (2 * h)
+        xt = torch.tensor(x, requires_grad=True)
+        res = hjbppo.hjb_residual(agent.value(xt), xt, torch.tensor(x + e / h), torch.zeros(7), 1.0, 1.0)
+        np.testing.assert_allclose(res["paper"].detach().numpy(), fd, rtol=1e-6, atol=1e-8)  # ln(1) V + 0 + grad . e_i
 
 
 def test_critic_input_gradient_matches_hand_derivation():
@@ -93,7 +105,7 @@ def test_critic_input_gradient_matches_hand_derivation():
 
 # ----------------------------------------------------------------------------- the HJB residual, eq. (6)
 def residual(critic, x, x_next, rewards, gamma, dt):
-    """hjb_residual as ppo_hjb_loss calls it: V from a leaf x."""
+    """hjb_residual as minibatch_loss calls it: V from a leaf x."""
     x = x.detach().requires_grad_(True)
     return hjbppo.hjb_residual(critic(x), x, x_next, rewards, gamma, dt)
 
@@ -216,6 +228,8 @@ def test_compute_gae_by_hand():
     d0, d1, d2 = 1 + g * 1.0 - 0.5, 2 + g * 5.0 - 1.0, 3 - 1.5
     adv, _ = hjbppo.compute_gae(r, v, nv, term, trunc, g, lam)
     assert adv[:, 0].tolist() == pytest.approx([d0 + g * lam * d1, d1, d2])
+    one, _ = hjbppo.compute_gae(r[:1], v[:1], nv[:1], term[:1], trunc[:1], g, lam)  # a one-step rollout: A = delta
+    assert one[:, 0].tolist() == pytest.approx([d0])
 
 
 # ----------------------------------------------------------------------------- clipped objective
@@ -236,8 +250,9 @@ def test_clipped_surrogate_loss_value_and_gradient(ratio, adv, clipped):
 
 
 # ----------------------------------------------------------------------------- the fast path equals a plain one
-def test_minibatch_loss_and_step_equal_plain_reference(tmp_path):
-    args = run_args(tmp_path, "--lambda-hjb", "0.3", "--ent-coef", "0.01", "--clip-vloss")
+@pytest.mark.parametrize("norm_adv", ["--norm-adv", "--no-norm-adv"])
+def test_minibatch_loss_and_step_equal_plain_reference(tmp_path, norm_adv):
+    args = run_args(tmp_path, "--lambda-hjb", "0.3", "--ent-coef", "0.01", norm_adv)
     agent = float64_agent(obs_dim=5, act_dim=2, seed=4, norm_obs=True)
     g = torch.Generator().manual_seed(5)
     B = 64
@@ -251,12 +266,12 @@ def test_minibatch_loss_and_step_equal_plain_reference(tmp_path):
     dist = torch.distributions.Normal(agent.mean(mb["obs"]), agent.actor_logstd.exp())
     logprob = dist.log_prob(mb["actions"]).sum(-1)
     entropy = dist.entropy().sum(-1).mean()
-    adv = (mb["advantages"] - mb["advantages"].mean()) / (mb["advantages"].std() + 1e-8)
+    adv = mb["advantages"]
+    if norm_adv == "--norm-adv":  # SB3's: per minibatch, std with Bessel's correction
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     ratio = (logprob - mb["logprobs"]).exp()
     pg = torch.max(-adv * ratio, -adv * ratio.clamp(0.8, 1.2)).mean()
-    v = agent.value(mb["obs"])
-    v_clip = mb["values"] + (v - mb["values"]).clamp(-0.2, 0.2)
-    mse_u = torch.max((v - mb["returns"]) ** 2, (v_clip - mb["returns"]) ** 2).mean()
+    mse_u = ((agent.value(mb["obs"]) - mb["returns"]) ** 2).mean()
     x = mb["obs"].clone().requires_grad_(True)
     (gx,) = torch.autograd.grad(agent.value(x).sum(), x, create_graph=True)
     res = agent.value(x) * math.log(0.99) + mb["rewards"] + (gx * (mb["next_obs"] - mb["obs"]) / dt).sum(-1)
@@ -270,7 +285,7 @@ def test_minibatch_loss_and_step_equal_plain_reference(tmp_path):
     np.testing.assert_allclose(rollout_mean, agent.mean(mb["obs"]).detach().numpy(), rtol=1e-10, atol=1e-12)
 
     params_before = {name: p.detach().clone() for name, p in agent.named_parameters()}
-    loss, parts, got_logprob = hjbppo.ppo_hjb_loss(agent, mb, args)
+    loss, parts, got_logprob = hjbppo.minibatch_loss(agent, mb, args)
     assert torch.allclose(got_logprob, logprob, rtol=1e-12)
     assert torch.allclose(hjbppo.gaussian_entropy(agent.actor_logstd), entropy, rtol=1e-12)
     assert set(parts) == {"mse_u", "policy_loss", "mse_f", "mse_f_paper", "mse_f_consistent"}
@@ -291,11 +306,11 @@ def test_minibatch_loss_and_step_equal_plain_reference(tmp_path):
                                   {"params": list(plain.critic.parameters()), "lr": 3e-4}], eps=1e-5, foreach=False)
     for _ in range(3):
         fast_opt.zero_grad(set_to_none=False)
-        hjbppo.ppo_hjb_loss(agent, mb, args)[0].backward()
+        hjbppo.minibatch_loss(agent, mb, args)[0].backward()
         torch.nn.utils.clip_grad_norm_(flat_params, 0.5, foreach=True)
         fast_opt.step()
         plain_opt.zero_grad()
-        hjbppo.ppo_hjb_loss(plain, mb, args)[0].backward()
+        hjbppo.minibatch_loss(plain, mb, args)[0].backward()
         torch.nn.utils.clip_grad_norm_(list(plain.parameters()), 0.5, foreach=False)
         plain_opt.step()
     for (name, a), b in zip(agent.named_parameters(), plain.parameters()):
@@ -309,13 +324,20 @@ def leaf_with_grad(grad):
     return p
 
 
+def clip(params, max_norm, mode):  # clip_gradients' logged columns as (norms, scales), each [actor, critic]
+    out = hjbppo.clip_gradients(params, max_norm, mode)
+    assert set(out) == {"grad_norm_actor", "grad_norm_critic", "clip_scale_actor", "clip_scale_critic"}
+    return (torch.stack([out["grad_norm_actor"], out["grad_norm_critic"]]),
+            torch.stack([out["clip_scale_actor"], out["clip_scale_critic"]]))
+
+
 @pytest.mark.parametrize("mode", ["joint", "apart"])
 def test_clip_gradients_by_hand_and_against_clip_grad_norm(mode):
     """Actor gradient norm 5, critic 12 (13 together), clipped to 0.5: by hand, and against torch's clip_grad_norm_
     once over both (joint) or once per network (apart); gradients under the limit are left alone."""
     grads = [torch.tensor([3.0, 4.0]), torch.tensor([0.0, 12.0, 0.0])]
     params, copies = [leaf_with_grad(g) for g in grads], [leaf_with_grad(g) for g in grads]
-    norms, scales = hjbppo.clip_gradients(params, 0.5, mode)
+    norms, scales = clip(params, 0.5, mode)
     assert norms.tolist() == pytest.approx([5.0, 12.0])
     assert scales.tolist() == pytest.approx([0.5 / 13] * 2 if mode == "joint" else [0.5 / 5, 0.5 / 12], rel=1e-5)
     for group in ([copies] if mode == "joint" else [[c] for c in copies]):
@@ -323,7 +345,7 @@ def test_clip_gradients_by_hand_and_against_clip_grad_norm(mode):
     for p, c in zip(params, copies):
         assert torch.equal(p.grad, c.grad)
     small = [leaf_with_grad(torch.tensor([0.3, 0.0])), leaf_with_grad(torch.tensor([0.4]))]  # 0.5 together
-    _, scales = hjbppo.clip_gradients(small, 0.45, mode)
+    _, scales = clip(small, 0.45, mode)
     assert scales.tolist() == pytest.approx([0.45 / 0.5] * 2 if mode == "joint" else [1.0, 1.0], rel=1e-5)
     assert small[1].grad.item() == pytest.approx(0.4 * 0.9 if mode == "joint" else 0.4, rel=1e-5)
 
@@ -334,10 +356,10 @@ def test_clip_gradients_on_seed_rows_clips_each_seed_alone(mode):
     g = torch.Generator().manual_seed(0)
     rows = [leaf_with_grad(torch.randn(3, n, generator=g) * torch.tensor([[0.1], [1.0], [10.0]])) for n in (4, 6)]
     singles = [[leaf_with_grad(r.grad[k]) for r in rows] for k in range(3)]
-    norms, scales = hjbppo.clip_gradients(rows, 0.5, mode)
+    norms, scales = clip(rows, 0.5, mode)
     assert norms.shape == scales.shape == (2, 3)
     for k, params in enumerate(singles):
-        one_norms, one_scales = hjbppo.clip_gradients(params, 0.5, mode)
+        one_norms, one_scales = clip(params, 0.5, mode)
         assert torch.allclose(norms[:, k], one_norms) and torch.allclose(scales[:, k], one_scales)
         assert all(torch.allclose(r.grad[k], p.grad) for r, p in zip(rows, params))
     assert scales[:, 0].tolist() == [1.0, 1.0] and (scales[:, 2] < 0.1).all()  # the rows differ: each is its own
@@ -365,7 +387,7 @@ def test_update_networks_steps_as_a_plain_loop_with_each_learning_rate_and_clip(
     for perm in perms:
         for start in (0, 32):
             opt.zero_grad()
-            hjbppo.ppo_hjb_loss(plain, {k: v[perm[start:start + 32]] for k, v in batch.items()}, args)[0].backward()
+            hjbppo.minibatch_loss(plain, {k: v[perm[start:start + 32]] for k, v in batch.items()}, args)[0].backward()
             norms = [torch.linalg.vector_norm(torch.cat([p.grad.reshape(-1) for p in ps])).item()
                      for ps in (actor, critic)]
             if mode == "joint":
@@ -483,9 +505,8 @@ def test_defaults_are_table_1_and_lambda_is_table_2():
     args = hjbppo.parse_args([])
     assert (args.num_steps, args.learning_rate, args.critic_learning_rate, args.update_epochs,
             args.minibatch_size, args.gamma, args.gae_lambda) == (2048, 3e-4, 3e-4, 10, 64, 0.99, 0.95)
-    assert (args.clip_coef, args.ent_coef, args.vf_coef, args.max_grad_norm, args.norm_adv, args.anneal_lr,
-            args.norm_obs, args.norm_reward, args.clip_vloss, args.hjb_form) == (
-        0.2, 0.0, 0.5, 0.5, True, False, False, False, False, "paper")
+    assert (args.clip_coef, args.ent_coef, args.vf_coef, args.max_grad_norm, args.norm_adv, args.norm_obs,
+            args.hjb_form, args.clip_grad) == (0.2, 0.0, 0.5, 0.5, True, False, "paper", "joint")
     assert args.env_id == "Reacher-v4" and args.lambda_hjb == 1.0
     table_2 = {"Ant-v4": 0.1, "HalfCheetah-v4": 0.1, "Humanoid-v4": 1e-4, "HumanoidStandup-v4": 1.0,
                "InvertedPendulum-v4": 1e-4, "InvertedDoublePendulum-v4": 1e-3, "Reacher-v4": 1.0,
@@ -505,7 +526,6 @@ def test_short_real_run_writes_everything(tmp_path, env_id, lam):
     rows = read_csv(os.path.join(run_dir, "progress.csv"))
     assert [int(r["global_step"]) for r in rows] == [128, 256]
     for r in rows:
-        assert r["mse_f"] == r["mse_f_paper"]  # the default form is trained; both are logged
         for col in ("mse_u", "mse_f", "mse_f_paper", "mse_f_consistent", "policy_loss", "entropy", "approx_kl"):
             assert math.isfinite(float(r[col])), col
     episodes = read_csv(os.path.join(run_dir, "episodes.csv"))
@@ -532,20 +552,23 @@ def test_run_name_and_consistent_form(tmp_path, capsys):
     assert [int(r["update"]) for r in read_csv(os.path.join(run_dir, "progress.csv"))] == [1, 2, 3]
 
 
-def test_same_seed_gives_identical_progress(tmp_path):
-    dirs = [hjbppo.train(run_args(tmp_path / str(i), "--total-timesteps", "256", "--norm-obs", "--norm-reward"))
-            for i in range(2)]
-    a, b = (progress_without_timing(d) for d in dirs)
+def test_a_seed_fixes_the_run_and_another_seed_changes_every_draw(tmp_path):
+    """Runs are deterministic per seed (the bit-for-bit comparisons rest on it), and --seed reaches every draw:
+    seed 2 changes the first episodes (env and noise) and the losses (weights and minibatch orders)."""
+    dirs = [hjbppo.train(run_args(tmp_path / str(i), "--total-timesteps", "256", "--norm-obs", "--seed", seed))
+            for i, seed in enumerate(("1", "1", "2"))]
+    a, b, c = (progress_without_timing(d) for d in dirs)
     assert a == b and len(a) == 2
-    assert read_csv(os.path.join(dirs[0], "episodes.csv")) == read_csv(os.path.join(dirs[1], "episodes.csv"))
+    episodes = [[e["episodic_return"] for e in read_csv(os.path.join(d, "episodes.csv"))] for d in dirs]
+    assert episodes[0] == episodes[1] and len(episodes[0]) == 5 and episodes[2] != episodes[0]
+    assert all(r[col] != q[col] for r, q in zip(a, c) for col in ("mse_u", "policy_loss", "approx_kl", "mse_f"))
 
 
-def test_anneal_lr_is_linear_to_zero_and_num_envs_multiplies_the_batch(tmp_path):
-    run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "1024", "--num-envs", "2", "--anneal-lr",
-                                    "--learning-rate", "1e-3"))
+def test_num_envs_multiplies_the_batch(tmp_path):
+    run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "1024", "--num-envs", "2", "--learning-rate", "1e-3"))
     rows = read_csv(os.path.join(run_dir, "progress.csv"))
     assert [int(r["global_step"]) for r in rows] == [256, 512, 768, 1024]  # 128 steps x 2 envs per update
-    assert [float(r["learning_rate"]) for r in rows] == pytest.approx([1e-3, 0.75e-3, 0.5e-3, 0.25e-3])
+    assert [float(r["learning_rate"]) for r in rows] == [1e-3] * 4  # constant, as SB3's default
     episodes = read_csv(os.path.join(run_dir, "episodes.csv"))
     assert len(episodes) == 2 * (1024 // 2 // 50)  # each env finishes a 50-step Reacher episode every 50 steps
 
@@ -558,9 +581,18 @@ def test_deleting_the_hjbppo_lines_leaves_the_ppo_that_lambda_zero_runs(tmp_path
     lines = open_text(HERE, "hjbppo.py").splitlines(keepends=True)
     ppo = "".join(line for line in lines if "# HJBPPO" not in line)
     assert len(lines) - len(ppo.splitlines()) > 30  # the residual, the loss term, dt, the logs, the flags
-    names = {n.id for n in ast.walk(ast.parse(ppo)) if isinstance(n, ast.Name)} | {
-        n.attr for n in ast.walk(ast.parse(ppo)) if isinstance(n, ast.Attribute)}
-    assert not names & {"dt", "lambda_hjb", "hjb_form", "hjb_residual", "PAPER_LAMBDA_HJB"}, names
+    def hjb_words(source):  # every name, attribute, function, argument, keyword and string but the docstrings and
+        tree = ast.parse(source)  # the file tag that names HJB, its residual, MSE_f or dt
+        docstrings = {id(f.body[0].value) for f in ast.walk(tree) if isinstance(f, (ast.Module, ast.ClassDef, ast.FunctionDef))
+                      and ast.get_docstring(f) is not None}
+        words = [getattr(n, a) for n in ast.walk(tree) for a in ("id", "attr", "name", "arg")
+                 if isinstance(getattr(n, a, None), str)]
+        words += [n.value for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)
+                  and id(n) not in docstrings and n.value != hjbppo.FORMAT]
+        return [w for w in words if re.search(r"hjb|mse_f|\bdt\b|residual", w, re.IGNORECASE)]
+    assert not hjb_words(ppo), hjb_words(ppo)
+    assert {"hjb_residual", "lambda_hjb", "dt", "mse_f", "losses/hjb_loss"} - {"losses/hjb_loss"} <= set(
+        hjb_words("".join(lines)))  # the same search finds them in hjbppo.py
     (tmp_path / "ppo.py").write_text(ppo)
     argv = ["--env-id", "Reacher-v4", "--total-timesteps", "3072", "--num-steps", "1024", "--eval-episodes", "2",
             "--run-dir", str(tmp_path)]
@@ -576,7 +608,7 @@ def test_deleting_the_hjbppo_lines_leaves_the_ppo_that_lambda_zero_runs(tmp_path
         assert open_text(tmp_path, "stripped", name) == open_text(tmp_path, "ref", name)
     proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), "--resume", str(tmp_path / "stripped"),
                            "--total-timesteps", "4096"], capture_output=True, text=True, check=False)
-    assert proc.returncode == 2 and "is a checkpoint of another program" in proc.stderr, proc.stderr  # one line
+    assert proc.returncode == 2 and "is not a checkpoint of this program" in proc.stderr, proc.stderr  # one line
     assert proc.stderr.count("\n") == 1 and json.loads(open_text(tmp_path, "stripped", "config.json"))["engine"] == "ppo.py"
 
 
@@ -611,6 +643,8 @@ BAD_INPUTS = [
     (["--total-timesteps", "2048.5"], "argument --total-timesteps: 2048.5 is not a whole number"),
     (["--total-timesteps", "lots"], "argument --total-timesteps: invalid integer value: 'lots'"),
     (["--no-such-flag"], "unrecognized arguments: --no-such-flag"),
+    (["--resume", "a", "--eval", "b"], "argument --eval: not allowed with argument --resume"),
+    (["--eval", "a", "--eval-episodes", "0"], "--eval-episodes must be positive, got 0"),
     pytest.param(["--env-id", "BipedalWalker-v3", "--lambda-hjb", "0"], "needs a package that is not installed: Box2D",
                  marks=pytest.mark.skipif(bool(importlib.util.find_spec("Box2D")), reason="Box2D is installed here")),
     (["--device", "foo"], "--device foo is not usable here"),
@@ -638,9 +672,7 @@ def test_bad_input_one_line_error_exit_2_nothing_written(tmp_path, capsys, argv,
 
 def test_bad_machine_one_line_error_exit_2_nothing_written(tmp_path, capsys, monkeypatch):
     (tmp_path / "a_file").write_text("")
-    monkeypatch.setitem(sys.modules, "wandb", None)  # as if not installed: importing it raises ImportError
-    for argv, message in ((["--run-dir", str(tmp_path / "a_file" / "runs")], "cannot be created"),
-                          (["--track", "--run-dir", str(tmp_path / "runs")], "pip install wandb")):
+    for argv, message in ((["--run-dir", str(tmp_path / "a_file" / "runs")], "cannot be created"),):
         with pytest.raises(SystemExit) as exc:
             hjbppo.train(hjbppo.parse_args(argv))
         err = capsys.readouterr().err.strip().splitlines()
@@ -671,23 +703,28 @@ def test_non_finite_loss_stops_with_message_and_keeps_logs(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- checkpoints, resume, eval
-def test_checkpoint_and_model_hold_the_trained_state(tmp_path):
-    run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "384", "--norm-obs", "--norm-reward"))
+def test_checkpoint_and_model_hold_the_trained_state(tmp_path, monkeypatch):
+    """The files against the live run: the networks and Adam's moments as train() left them (captured when the
+    run closes), the generators as they stood, and the counts by hand."""
+    live, close_run = {}, hjbppo.close_run
+
+    def capture(run, args, agent, obs):
+        live.update(agent={k: v.clone() for k, v in agent.state_dict().items()}, optimizer=copy.deepcopy(
+            run["optimizer"].state_dict()), torch=torch.get_rng_state(), numpy=np.random.get_state()[1].copy())
+        return close_run(run, args, agent, obs)
+    monkeypatch.setattr(hjbppo, "close_run", capture)
+    run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "384", "--norm-obs"))
     ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
     model = torch.load(os.path.join(run_dir, "model.pt"), weights_only=True)
     assert ckpt["update"] == 3 and ckpt["global_step"] == 384
-    # the normalisation statistics counted every observation and every discounted return of 3 rollouts
-    assert ckpt["agent"]["obs_count"].item() == 384 and ckpt["ret_moments"][2].item() == 384
-    # optimizer: one Adam step per minibatch, 2 epochs x 2 minibatches x 3 updates
-    assert all(s["step"].item() == 12 for s in ckpt["optimizer"]["state"].values())
-    agent = hjbppo.Agent(11, 2, norm_obs=True)
-    agent.load_state_dict(model["agent"])
-    for k, v in agent.state_dict().items():
-        assert torch.equal(v, ckpt["agent"][k]), k
-    optimizer = hjbppo.make_optimizer(agent, hjbppo.parse_args([]))
-    optimizer.load_state_dict(ckpt["optimizer"])
-    for state, saved in zip(optimizer.state_dict()["state"].values(), ckpt["optimizer"]["state"].values()):
-        assert all(torch.equal(state[k], saved[k]) for k in saved)
+    assert ckpt["agent"]["obs_count"].item() == 384  # --norm-obs counted every observation of 3 rollouts
+    for saved in (ckpt["agent"], model["agent"]):
+        assert saved.keys() == live["agent"].keys() and all(torch.equal(saved[k], live["agent"][k]) for k in saved)
+    states = list(ckpt["optimizer"]["state"].values())
+    assert len(states) == 2 and all(s["step"].item() == 12 for s in states)  # 2 epochs x 2 minibatches x 3 updates
+    for saved, state in zip(states, live["optimizer"]["state"].values()):
+        assert all(torch.equal(saved[k], state[k]) for k in ("exp_avg", "exp_avg_sq")) and saved["exp_avg"].abs().sum()
+    assert torch.equal(ckpt["rng"]["torch"], live["torch"]) and ckpt["rng"]["numpy"][1] == live["numpy"].tolist()
 
 
 def start_cli(*argv):
@@ -879,8 +916,8 @@ def test_resume_after_a_kill_without_checkpoint_redoes_the_lost_updates_once(tmp
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     events = EventAccumulator(run_dir)
     events.Reload()
-    assert [e.step for e in events.Scalars("losses/value_loss")] == [int(r["global_step"]) for r in full]
-    assert [e.value for e in events.Scalars("losses/value_loss")] == pytest.approx([float(r["mse_u"]) for r in full])
+    assert [e.step for e in events.Scalars("losses/mse_u")] == [int(r["global_step"]) for r in full]
+    assert [e.value for e in events.Scalars("losses/mse_u")] == pytest.approx([float(r["mse_u"]) for r in full])
     assert [e.step for e in events.Scalars("charts/episodic_return")] == [int(e["global_step"]) for e in full_episodes]
 
 
@@ -991,16 +1028,18 @@ def test_resume_refuses_in_one_line_what_it_cannot_continue(tmp_path, capsys):
         assert exc.value.code == 2 and len(errors) == 1, errors
         return errors[0]
     run = hjbppo.train(run_args(tmp_path, "--total-timesteps", "512", "--run-name", "r"))  # 4 updates, finished
-    assert "has finished its 512 steps; pass a larger --total-timesteps" in refused("--resume", run)
-    assert "has finished its 512 steps" in refused("--resume", run, "--total-timesteps", "256")
+    finished = "has trained 512 steps; pass a larger --total-timesteps, or --eval it"
+    assert finished in refused("--resume", run)
+    assert finished in refused("--resume", run, "--total-timesteps", "256")
     os.remove(os.path.join(run, "eval.json"))  # as if killed after its last checkpoint
-    assert "has trained 512 steps; --total-timesteps 256 is fewer" in refused("--resume", run, "--total-timesteps", "256")
+    assert finished in refused("--resume", run, "--total-timesteps", "256")
     ckpt = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=True)
-    torch.save({k: v for k, v in ckpt.items() if k != "envs"}, os.path.join(run, "checkpoint.pt"))
-    assert "an earlier hjbppo.py's checkpoint, without the envs' state" in refused("--resume", run)
-    torch.save({**ckpt, "columns": ckpt["columns"][:5]}, os.path.join(run, "checkpoint.pt"))
-    assert "a checkpoint of another program" in refused("--resume", run)
-    assert "cannot read the arguments of" in refused("--resume", str(tmp_path))  # not a run directory
+    other = "is not a checkpoint of this program and version"
+    torch.save({k: v for k, v in ckpt.items() if k != "columns"}, os.path.join(run, "checkpoint.pt"))  # an earlier one
+    assert other in refused("--resume", run)
+    torch.save({**ckpt, "columns": ckpt["columns"][:5]}, os.path.join(run, "checkpoint.pt"))  # another program's
+    assert other in refused("--resume", run)
+    assert "config.json (FileNotFoundError)" in refused("--resume", str(tmp_path))  # not a run directory
     assert not os.path.exists(os.path.join(run, "eval.json")) and len(read_csv(os.path.join(run, "progress.csv"))) == 4
 
 
@@ -1159,8 +1198,8 @@ def test_four_training_iterations_equal_stable_baselines3_learn(tmp_path, monkey
     seed, iterations = 3, 4
     drawn = {"eps": [], "perms": []}
     collect, update, make_optimizer = hjbppo.collect_rollout, hjbppo.update_networks, hjbppo.make_optimizer
-    monkeypatch.setattr(hjbppo, "collect_rollout", lambda envs, agent, obs, eps, stop=None: (
-        drawn["eps"].append(eps.clone()), collect(envs, agent, obs, eps, stop))[1])
+    monkeypatch.setattr(hjbppo, "collect_rollout", lambda envs, agent, obs, eps: (
+        drawn["eps"].append(eps.clone()), collect(envs, agent, obs, eps))[1])
     monkeypatch.setattr(hjbppo, "update_networks", lambda agent, optimizer, batch, perms, args: (
         drawn["perms"].extend(perms), update(agent, optimizer, batch, perms, args))[1])
     monkeypatch.setattr(hjbppo, "make_optimizer", lambda agent, args: (
@@ -1213,60 +1252,6 @@ def test_capture_video_records_every_evaluation_episode_named_by_its_seed(tmp_pa
         assert len({f.tobytes() for f in frames}) > frames_per_episode // 2  # the arm moves
         first[name] = frames[0].tobytes()
     assert len(set(first.values())) == 3  # each episode starts elsewhere: seed 7's is not seed 1's first
-
-
-def wandb_records(path):
-    """The protobuf records of a .wandb file, a LevelDB-style log: 32 KiB blocks of [crc32, length, type] chunks."""
-    from wandb.proto import wandb_internal_pb2
-
-    data, pos, part = Path(path).read_bytes(), 7, b""  # 7: the ":W&B" header, magic and version
-    assert data[:4] == b":W&B"
-    while pos + 7 <= len(data):
-        _, length, kind = struct.unpack("<IHB", data[pos:pos + 7])
-        if 32768 - pos % 32768 < 7 or (length, kind) == (0, 0):  # a block's padding
-            pos += 32768 - pos % 32768
-            continue
-        part, pos = part + data[pos + 7:pos + 7 + length], pos + 7 + length
-        if kind in (1, 4):  # a FULL record, or the LAST chunk of one
-            record = wandb_internal_pb2.Record()
-            record.ParseFromString(part)
-            part = b""
-            yield record
-
-
-def test_track_logs_config_and_every_scalar_to_wandb_offline(tmp_path, monkeypatch):
-    monkeypatch.setenv("WANDB_MODE", "offline")
-    monkeypatch.setenv("WANDB_SILENT", "true")
-    monkeypatch.chdir(tmp_path)  # W&B writes ./wandb
-    run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "256", "--track"))
-    (log,) = Path(tmp_path, "wandb").glob("offline-run-*/run-*.wandb")
-    records = list(wandb_records(log))
-    config = {item.key: json.loads(item.value_json) for r in records if r.WhichOneof("record_type") == "run"
-              for item in r.run.config.update}
-    assert config["env_id"] == "Reacher-v4" and config["lambda_hjb"] == 1.0 and config["track"] is True
-    history = [{item.key or "/".join(item.nested_key): json.loads(item.value_json) for item in r.history.item}
-               for r in records if r.WhichOneof("record_type") == "history"]
-    updates = [h for h in history if "losses/hjb_loss" in h]
-    progress = read_csv(os.path.join(run_dir, "progress.csv"))
-    assert [h["global_step"] for h in updates] == [int(r["global_step"]) for r in progress]
-    for h, r in zip(updates, progress):  # through TensorBoard's event files: float32
-        for tag, column in (("losses/hjb_loss", "mse_f"), ("losses/value_loss", "mse_u"),
-                            ("losses/hjb_loss_consistent", "mse_f_consistent"), ("losses/approx_kl", "approx_kl")):
-            assert h[tag] == pytest.approx(float(r[column]), rel=1e-6), tag
-    episodes = [h["charts/episodic_return"] for h in history if "charts/episodic_return" in h]
-    assert episodes == pytest.approx([float(e["episodic_return"]) for e in read_csv(os.path.join(run_dir,
-                                                                                                 "episodes.csv"))])
-
-
-def test_track_on_resume_continues_the_same_wandb_run(tmp_path, monkeypatch):
-    monkeypatch.setenv("WANDB_MODE", "offline")
-    monkeypatch.setenv("WANDB_SILENT", "true")
-    monkeypatch.chdir(tmp_path)
-    run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "256", "--track"))
-    first = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["wandb_id"]
-    hjbppo.train(hjbppo.parse_args(["--resume", run_dir, "--total-timesteps", "384"]))
-    second = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["wandb_id"]
-    assert first and second == first  # the resumed session is the same W&B run (a new one gets a new id)
 
 
 def test_v5_ids_take_the_v4_tasks_lambda_and_config_says_which(tmp_path):

@@ -36,7 +36,7 @@ def first_minibatch_gradients(env_id, variant, seed):
     for env in envs["envs"]:
         env.close()
     batch = hjbppo.compute_advantages(agent, rollout, args)
-    loss, _, _ = hjbppo.ppo_hjb_loss(agent, {k: v[:args.minibatch_size] for k, v in batch.items()}, args)
+    loss, _, _ = hjbppo.minibatch_loss(agent, {k: v[:args.minibatch_size] for k, v in batch.items()}, args)
     loss.backward()
     return agent, args
 

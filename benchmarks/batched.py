@@ -5,7 +5,7 @@
 
 The K agents' parameters are stacked along a leading seed axis and trained with batched matmuls (torch.baddbmm), so
 one minibatch step costs little more than one seed's; hjbppo.py's math (gaussian_logprob, compute_gae, hjb_residual,
-the clipped objective, ppo_hjb_loss, clip_gradients, mean_losses) runs unchanged on the [K, B, ...] tensors. Seed k
+the clipped objective, minibatch_loss, clip_gradients, mean_losses) runs unchanged on the [K, B, ...] tensors. Seed k
 draws its initial weights, rollout noise and minibatch orders from its own torch.Generator, in the order and from
 the stream of `hjbppo.py --seed k`, and its envs are seeded as hjbppo.py seeds them. Per seed: minibatch
 permutations, advantage normalisation, the gradient clip (--clip-grad joint or apart); Adam is elementwise, so it is
@@ -43,7 +43,7 @@ FORMAT = "hjbppo-batched-2"
 # The per-layer gradients are views into each group's [K, P] buffer (as hjbppo.make_optimizer's are into [P]); autograd
 # accumulates into them in place all the same, and says so once per layer
 warnings.filterwarnings("ignore", "grad and param do not obey the gradient layout contract")
-UNSUPPORTED = ("seed", "run_name", "resume", "eval", "track", "capture_video")
+UNSUPPORTED = ("seed", "run_name", "resume", "eval", "capture_video")
 
 
 def fail(message, code=2):
@@ -81,7 +81,7 @@ def stack(tensors):
 
 class StackedAgent(nn.Module):
     """K hjbppo.Agent's in one: each Linear becomes weight [K, out, in], bias [K, out]; mean(x) and value(x) take
-    x [K, B, obs_dim], and actor_logstd is [K, act_dim]: the interface that hjbppo.ppo_hjb_loss uses."""
+    x [K, B, obs_dim], and actor_logstd is [K, act_dim]: the interface that hjbppo.minibatch_loss uses."""
 
     def __init__(self, agents):
         super().__init__()
@@ -178,12 +178,12 @@ def collect_rollouts(envs, agent, obs, eps, stop=None):
     return ro, obs, episodes
 
 
-def compute_advantages(agent, ro, args, rewards=None):
+def compute_advantages(agent, ro, args):
     """hjbppo.compute_advantages for K seeds: a batch of [K, T * N, ...] tensors; GAE runs on [T, K * N] columns."""
     T, K, N = ro["rewards"].shape
     flat = {k: torch.from_numpy(ro[k]).to(args.device).transpose(0, 1).reshape(K, T * N, -1)
             for k in ("obs", "next_obs", "actions")}
-    rewards = torch.from_numpy(ro["rewards"]) if rewards is None else rewards  # [T, K, N]
+    rewards = torch.from_numpy(ro["rewards"])  # [T, K, N]
     with torch.no_grad():
         values = agent.value(flat["obs"]).cpu().reshape(K, T, N).transpose(0, 1)
         next_values = agent.value(flat["next_obs"]).cpu().reshape(K, T, N).transpose(0, 1)
@@ -207,12 +207,12 @@ def update_networks(agent, optimizer, batch, perms, args):
         shuffled = {k: v[rows, perm] for k, v in batch.items()}
         for start in range(0, batch_size, args.minibatch_size):
             mb = {k: v[:, start:start + args.minibatch_size] for k, v in shuffled.items()}
-            loss, parts, new_logprob = hjbppo.ppo_hjb_loss(agent, mb, args)
+            loss, parts, new_logprob = hjbppo.minibatch_loss(agent, mb, args)
             optimizer.zero_grad(set_to_none=False)
             loss.sum().backward()  # the seeds share no parameter: each gets its own gradient
-            norms, scales = hjbppo.clip_gradients(flat_params, args.max_grad_norm, args.clip_grad)  # per seed
+            clipped = hjbppo.clip_gradients(flat_params, args.max_grad_norm, args.clip_grad)  # per seed
             optimizer.step()
-            losses.append({**parts, **hjbppo.clip_record(norms, scales)})
+            losses.append({**parts, **clipped})
             new_logprobs[epoch, rows, perm[:, start:start + args.minibatch_size]] = new_logprob.detach()
     if args.norm_obs:
         for k in range(K):
@@ -251,18 +251,12 @@ def train(ours, seed_args):
     failed = batch_run["failed"]
     with write_errors_in_one_line(batch_run, ours):
         while batch_run["update"] < batch_run["num_updates"] and not batch_run["stop"].is_set():
-            for group, lr in zip(optimizer.param_groups, (args.learning_rate, args.critic_learning_rate)):
-                group["lr"] = (1.0 - batch_run["update"] / batch_run["num_updates"] if args.anneal_lr else 1.0) * lr
             t0 = time.time()
             eps = torch.stack([torch.randn((T, N, act_dim), generator=g) for g in generators]).to(args.device)
             rollout, obs, episodes = collect_rollouts(envs, agent, obs, eps, batch_run["stop"])
             if rollout is None:
                 break
-            rewards = None
-            if args.norm_reward:  # hjbppo.normalize_rewards, per seed
-                rewards = torch.stack([hjbppo.normalize_rewards({k: v[:, i] for k, v in rollout.items()}, run,
-                                                                args.gamma) for i, run in enumerate(runs)], 1)
-            batch = compute_advantages(agent, rollout, args, rewards)
+            batch = compute_advantages(agent, rollout, args)
             rollout_s, t0 = time.time() - t0, time.time()
             perms = torch.stack([torch.stack([torch.randperm(T * N, generator=g) for g in generators])
                                  for _ in range(args.update_epochs)]).to(args.device)
@@ -313,12 +307,9 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
         batch_run["obs"] = np.stack([hjbppo.reset_envs(e, a.seed) for e, a in zip(envs, seed_args)])
     for k, (a, env) in enumerate(zip(seed_args, envs)):
         run = {"update": batch_run["update"], "global_step": batch_run["global_step"], "dir": seed_dir(ours, a.seed),
-               "num_updates": batch_run["num_updates"], "recent_returns": deque(maxlen=50),
-               "discounted": np.zeros(args.num_envs), "envs": env, "wandb": None,
-               "ret_moments": (torch.zeros(()), torch.ones(()), torch.zeros((), dtype=torch.float64))}
+               "num_updates": batch_run["num_updates"], "recent_returns": deque(maxlen=50), "envs": env}
         if ckpt:
             run["recent_returns"].extend(ckpt["recent_returns"][k])
-            run["ret_moments"], run["discounted"] = ckpt["ret_moments"][k], ckpt["discounted"][k].numpy()
         elif os.path.exists(run["dir"]):
             fail(f"{run['dir']} exists but {path} does not; pick another --run-dir or remove it")
         else:
@@ -326,7 +317,7 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
         batch_run["runs"].append(run)
         with write_errors_in_one_line(batch_run, ours):  # config.json and the logs' first writes
             hjbppo.open_logs(run, a, {"name": "benchmarks/batched.py", "seeds": ours.seeds}, resumed=ckpt is not None)
-    hjbppo.stop_on_signals(batch_run)  # the first signal stops after this step, a second at once
+    hjbppo.stop_on_signals(batch_run, "this step")  # the first signal stops after this step, a second at once
     batch_run["boundary"] = boundary_state(batch_run, generators, batch_run["obs"])
     return batch_run
 
@@ -354,13 +345,11 @@ def seed_dir(ours, seed):
     return os.path.join(ours.run_dir, f"seed{seed}")
 
 
-def boundary_state(batch_run, generators, obs):  # as hjbppo.boundary_state, per seed: its generator and its envs
+def boundary_state(batch_run, generators, obs):  # what hjbppo.checkpoint holds, per seed: its generator and its envs
     runs = batch_run["runs"]
     return {"update": batch_run["update"], "global_step": batch_run["global_step"],
             "generators": [g.get_state() for g in generators],
             "recent_returns": [list(r["recent_returns"]) for r in runs],
-            "ret_moments": [r["ret_moments"] for r in runs],
-            "discounted": [torch.from_numpy(r["discounted"].copy()) for r in runs],
             "envs": [hjbppo.envs_state(r["envs"], o) for r, o in zip(runs, obs)], "failed": dict(batch_run["failed"])}
 
 
@@ -394,8 +383,9 @@ def close_batch(batch_run, ours, seed_args, agent, template, failed):
     """hjbppo.close_run per seed: model.pt and eval.json; after a signal, the checkpoint and the resume command."""
     runs = batch_run["runs"]
     if batch_run["stop"].is_set():
-        checkpoint(batch_run, ours, seed_args)
-        hjbppo.ignore_signals()
+        checkpoint(batch_run, ours, seed_args)  # then exit 128 + n even if a signal lands in Python's shutdown
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, signal.SIG_IGN)
         for run in runs:
             hjbppo.close_files(run)
         resume = shlex.join([sys.executable, os.path.relpath(__file__), *sys.argv[1:]])

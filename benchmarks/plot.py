@@ -345,7 +345,7 @@ def across_tasks_section(s):
            "P(X > PPO) averaged over the tasks: rliable's probability of improvement with X and PPO as [seeds, tasks] "
            "score matrices, its CI from the bootstrap stratified by task; the verdict rule above, interim until all "
            f"{len(TASKS)} tasks have all {PLANNED_SEEDS} seeds. Only the seeds every task has count (the lowest "
-           "seed numbers first). This is the test of the abstract's \"superior performance\" in general.", "",
+           "seed numbers first). This is the test of the abstract's \"improved performance\" (the introduction's \"superior performance\") in general.", "",
            "| comparison | tasks | seeds per task | metric | P(X > PPO) [95% CI] | verdict |", "|---|---|---|---|---|---|"]
     if not tasks:
         return out + ["", "(no task has finished runs of every variant yet)"]
