@@ -365,6 +365,65 @@ def test_clip_gradients_on_seed_rows_clips_each_seed_alone(mode):
     assert scales[:, 0].tolist() == [1.0, 1.0] and (scales[:, 2] < 0.1).all()  # the rows differ: each is its own
 
 
+def test_at_lambda_zero_the_residual_is_only_logged(tmp_path, monkeypatch):
+    """lambda 0: no second-order graph is built, and a residual that overflows (dt = 1e-300) cannot reach the
+    loss, which stays PPO's; lambda > 0 builds the graph that the double backward needs."""
+    agent, g = float64_agent(), torch.Generator().manual_seed(3)
+    mb = {k: torch.randn(8, *shape, generator=g, dtype=torch.float64) for k, shape in (
+        ("obs", (5,)), ("actions", (2,)), ("advantages", ()), ("returns", ()), ("values", ()), ("rewards", ()),
+        ("logprobs", ()))}
+    mb["next_obs"] = mb["obs"] + 1.0
+    graphs, residual = [], hjbppo.hjb_residual
+    monkeypatch.setattr(hjbppo, "hjb_residual", lambda *a, **k: (graphs.append(k.get("create_graph", True)),
+                                                                 residual(*a, **k))[1])
+    losses = {}
+    for lam in ("0", "0.5"):
+        args = run_args(tmp_path, "--lambda-hjb", lam)
+        args.dt = 1e-300
+        losses[lam], parts, _ = hjbppo.minibatch_loss(agent, mb, args)
+        assert math.isinf(parts["mse_f"].item())
+    assert graphs == [False, True]
+    assert math.isfinite(losses["0"].item()) and not math.isfinite(losses["0.5"].item())
+
+
+class SeedStack:
+    """K agents behind the [K, B, ...] interface of the seed-batched engine, by a plain loop over the seeds."""
+
+    def __init__(self, agents):
+        self.agents, self.actor_logstd = agents, torch.stack([a.actor_logstd for a in agents])
+
+    def mean(self, x):
+        return torch.stack([a.mean(x[k]) for k, a in enumerate(self.agents)])
+
+    def value(self, x):
+        return torch.stack([a.value(x[k]) for k, a in enumerate(self.agents)])
+
+
+def test_the_math_on_seed_rows_is_each_seeds_own(tmp_path):
+    """minibatch_loss (log-probability, advantage normalisation, clipped objective, MSE_u, both residuals, entropy)
+    and mean_losses on [K, B, ...] tensors, the batched engine's, against K calls on each seed's [B, ...] slice."""
+    args = run_args(tmp_path, "--lambda-hjb", "0.3", "--ent-coef", "0.01")
+    args.dt, K, B = 0.02, 3, 16
+    agents = [float64_agent(obs_dim=5, act_dim=2, seed=k) for k in range(K)]
+    g = torch.Generator().manual_seed(9)
+    mb = {k: torch.randn(K, B, *shape, generator=g, dtype=torch.float64) * scale for k, shape, scale in (
+        ("obs", (5,), 1), ("actions", (2,), 1), ("advantages", (), 1), ("returns", (), 1), ("values", (), 1),
+        ("rewards", (), 1), ("logprobs", (), 0.1))}
+    mb["advantages"] += torch.arange(K, dtype=torch.float64)[:, None] * 3  # seeds of other advantage means
+    mb["next_obs"] = mb["obs"] + 0.02 * torch.randn(K, B, 5, generator=g, dtype=torch.float64)
+    loss, parts, logprob = hjbppo.minibatch_loss(SeedStack(agents), mb, args)
+    assert loss.shape == logprob.shape[:1] == (K,) and all(v.shape == (K,) for v in parts.values())
+    for k, agent in enumerate(agents):
+        one_loss, one_parts, one_logprob = hjbppo.minibatch_loss(agent, {n: v[k] for n, v in mb.items()}, args)
+        assert torch.allclose(loss[k], one_loss, rtol=1e-12) and torch.allclose(logprob[k], one_logprob, rtol=1e-12)
+        assert all(torch.allclose(parts[n][k], one_parts[n], rtol=1e-12) for n in parts)
+    rows = [{n: v + i for n, v in parts.items()} for i in range(4)]  # 4 minibatches of [K] parts
+    means = hjbppo.mean_losses([{**r, **dict.fromkeys(("grad_norm_actor", "grad_norm_critic", "clip_scale_actor",
+                                                       "clip_scale_critic"), r["mse_u"])} for r in rows])
+    for n in parts:
+        assert torch.allclose(means[n], parts[n] + 1.5, rtol=1e-12), n  # the mean of v + 0, 1, 2, 3, per seed
+
+
 @pytest.mark.parametrize("mode", ["joint", "apart"])
 def test_update_networks_steps_as_a_plain_loop_with_each_learning_rate_and_clip(tmp_path, mode):
     """update_networks (flat buffers, fused Adam, clip_gradients) against plain per-layer Adam at alpha_1 (actor)
