@@ -791,7 +791,7 @@ def start_cli(*argv):
                             stderr=subprocess.PIPE, text=True)
 
 
-def wait_for_rows(tmp_path, n, timeout=60):
+def wait_for_rows(tmp_path, n, timeout=180):  # generous: a loaded 2-core machine runs an update in 20 s
     deadline = time.time() + timeout
     while time.time() < deadline:
         if any(len(p.read_text().splitlines()) > n for p in tmp_path.glob("*/progress.csv")):
