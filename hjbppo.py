@@ -197,8 +197,8 @@ def train(args):
                 fail(f"a loss became non-finite at update {run['update']} ({losses}); lower --learning-rate"
                      + " or --lambda-hjb"  # HJBPPO
                      + f". Logs so far are in {run['dir']}", code=1)
-            every = args.checkpoint_every or run["num_updates"]  # 0: only at the end (and on signals)
-            if run["update"] % every == 0 or run["update"] == run["num_updates"] or run["stop"].is_set():
+            every = args.checkpoint_every or run["num_updates"]  # 0: only at the end (close_run: on signals)
+            if run["update"] % every == 0 or run["update"] == run["num_updates"]:
                 checkpoint(run, args, obs)
         return close_run(run, args, agent, obs)
 
