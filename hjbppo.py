@@ -31,7 +31,7 @@ PAPER_LAMBDA_HJB = {"Ant-v4": 0.1, "HalfCheetah-v4": 0.1, "Humanoid-v4": 1e-4, "
                     "InvertedPendulum-v4": 1e-4, "InvertedDoublePendulum-v4": 1e-3, "Reacher-v4": 1.0,  # HJBPPO
                     "Swimmer-v4": 1e-4, "Hopper-v4": 0.1, "Walker2d-v4": 0.1}  # HJBPPO: Table 2
 FORMAT = "hjbppo-1"  # tag inside every checkpoint/model file, so a foreign file is recognised
-PROGRAM = os.path.splitext(os.path.basename(__file__))[0]  # names the default run directories
+PROGRAM = os.path.splitext(os.path.basename(__file__))[0]  # names the default run directories and the errors
 TIMING_COLUMNS = ("sps", "rollout_s", "update_s")
 PROGRESS_COLUMNS = ("update", "global_step", *TIMING_COLUMNS, "episodic_return", "mse_u",
                     "mse_f", "mse_f_paper", "mse_f_consistent",  # HJBPPO: the trained form's MSE_f, and both forms
@@ -281,15 +281,15 @@ def update_running_moments(mean, var, count, batch):  # --norm-obs: merge a batc
 
 
 # ----------------------------------------------------------------------------- plumbing (no learning below)
-def fail(message, code=2):  # one line that says what to change; no traceback
-    print(f"{os.path.basename(__file__)}: error: {message}", file=sys.stderr)
+def fail(message, code=2, program=f"{PROGRAM}.py"):  # one line that says what to change; no traceback
+    print(f"{program}: error: {message}", file=sys.stderr)
     raise SystemExit(code)
 
 def parse_args(argv=None):
     """The flags given (parsed once) over the defaults, or with --resume over the run's saved arguments."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], argument_default=argparse.SUPPRESS,
                                 allow_abbrev=False)  # a flag not given is absent
-    p.error = lambda message: fail(f"{message} (python {os.path.basename(__file__)} --help lists the flags)")
+    p.error = lambda message: fail(f"{message} (python {PROGRAM}.py --help lists the flags)")
     defaults = {}
 
     def a(flag, default, help, group=p, **kwargs):
@@ -520,7 +520,7 @@ def open_run(args, envs, agent, optimizer):  # directory, logs, counters, signal
         run["dir"] = make_run_dir(os.path.join(args.run_dir, name), "--run-dir")
         run["obs"] = reset_envs(envs, args.seed)
     with write_errors_in_one_line(run):  # config.json and the logs' first writes
-        open_logs(run, args, os.path.basename(__file__), resumed=bool(args.resume))
+        open_logs(run, args, f"{PROGRAM}.py", resumed=bool(args.resume))
     stop_on_signals(run)
     return run
 
@@ -533,11 +533,11 @@ def stop_on_signals(run, until="this update"):  # a first SIGINT/SIGTERM sets ru
         print(f"\n{signal.Signals(signum).name}: stopping after {until} (again to quit now)", file=sys.stderr)
     run["previous_handlers"] = signal.signal(signal.SIGINT, handler), signal.signal(signal.SIGTERM, handler)
 
-def make_run_dir(path, flag):
+def make_run_dir(path, flag, program=f"{PROGRAM}.py"):
     try:  # tried, not predicted: as root os.access says yes to /proc, where mkdir fails
         os.makedirs(path)
     except OSError as e:
-        fail(f"{flag} {path} cannot be created ({e.strerror}); pick another")
+        fail(f"{flag} {path} cannot be created ({e.strerror}); pick another", program=program)
     return path
 
 def open_logs(run, args, engine, resumed):  # config.json, TensorBoard and the CSVs

@@ -579,7 +579,9 @@ def test_defaults_are_table_1_and_lambda_is_table_2():
 @pytest.mark.parametrize("env_id,lam", [("Reacher-v4", "1.0"), ("Reacher-v4", "0"), ("Hopper-v4", "0.1"),
                                         ("Hopper-v4", "0")])
 def test_short_real_run_writes_everything(tmp_path, env_id, lam):
+    started = time.time()
     run_dir = hjbppo.train(run_args(tmp_path, "--env-id", env_id, "--lambda-hjb", lam, "--total-timesteps", "256"))
+    wall = time.time() - started
     assert sorted(f for f in os.listdir(run_dir) if not f.startswith("events")) == [
         "checkpoint.pt", "config.json", "episodes.csv", "eval.json", "model.pt", "progress.csv"]
     rows = read_csv(os.path.join(run_dir, "progress.csv"))
@@ -587,6 +589,7 @@ def test_short_real_run_writes_everything(tmp_path, env_id, lam):
     for r in rows:
         for col in ("mse_u", "mse_f", "mse_f_paper", "mse_f_consistent", "policy_loss", "entropy", "approx_kl"):
             assert math.isfinite(float(r[col])), col
+    assert 0 < sum(float(r["rollout_s"]) + float(r["update_s"]) for r in rows) <= wall  # the test's own clock
     episodes = read_csv(os.path.join(run_dir, "episodes.csv"))
     if env_id == "Reacher-v4":  # only truncations, every 50 steps
         assert [int(e["global_step"]) for e in episodes] == [50, 100, 150, 200, 250]
@@ -613,11 +616,14 @@ def test_run_name_and_consistent_form(tmp_path, capsys):
 
 def test_a_seed_fixes_the_run_and_another_seed_changes_every_draw(tmp_path):
     """Runs are deterministic per seed (the bit-for-bit comparisons rest on it), and --seed reaches every draw:
-    seed 2 changes the first episodes (env and noise) and the losses (weights and minibatch orders)."""
+    seed 2 changes the first episodes (env and noise) and the losses (weights and minibatch orders). --norm-obs
+    starts at mean 0, variance 1 (the identity), so its first update is the plain run's and its second is not."""
     dirs = [hjbppo.train(run_args(tmp_path / str(i), "--total-timesteps", "256", "--norm-obs", "--seed", seed))
             for i, seed in enumerate(("1", "1", "2"))]
     a, b, c = (progress_without_timing(d) for d in dirs)
     assert a == b and len(a) == 2
+    plain = progress_without_timing(hjbppo.train(run_args(tmp_path / "plain", "--total-timesteps", "256")))
+    assert plain[0] == a[0] and plain[1]["mse_u"] != a[1]["mse_u"]
     episodes = [[e["episodic_return"] for e in read_csv(os.path.join(d, "episodes.csv"))] for d in dirs]
     assert episodes[0] == episodes[1] and len(episodes[0]) == 5 and episodes[2] != episodes[0]
     assert all(r[col] != q[col] for r, q in zip(a, c) for col in ("mse_u", "policy_loss", "approx_kl", "mse_f"))
@@ -866,7 +872,7 @@ def test_a_full_disk_is_one_line_keeps_the_checkpoint_and_resumes_from_a_copy(tm
     subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(disk)], check=True)
     try:
         argv = ["--env-id", "Reacher-v4", "--lambda-hjb", "1", "--num-steps", "256", "--total-timesteps", "2560",
-                "--checkpoint-every", "1", "--eval-episodes", "1"]
+                "--update-epochs", "2", "--checkpoint-every", "1", "--eval-episodes", "1"]
         proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), *argv, "--run-dir", str(disk),
                                "--run-name", "r"], capture_output=True, text=True, check=False)
         assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
@@ -891,8 +897,8 @@ def test_a_full_disk_is_one_line_keeps_the_checkpoint_and_resumes_from_a_copy(tm
             assert "no checkpoint yet" in line and not list((disk / out).rglob("*.tmp"))
         subprocess.run(["umount", str(disk)], check=True)
         subprocess.run(["mount", "-t", "tmpfs", "-o", "size=40k", "tmpfs", str(disk)], check=True)
-        logs_only = ["--env-id", "Reacher-v4", "--num-steps", "256", "--total-timesteps", "25600", "--checkpoint-every",
-                     "0", "--run-dir", str(disk), "--run-name", "logs"]  # the CSVs and TensorBoard fill it
+        logs_only = ["--env-id", "Reacher-v4", "--num-steps", "256", "--total-timesteps", "25600", "--update-epochs",
+                     "1", "--checkpoint-every", "0", "--run-dir", str(disk), "--run-name", "logs"]  # the logs fill it
         proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), *logs_only], capture_output=True,
                               text=True, check=False)
         assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr  # TensorBoard's thread too
@@ -908,17 +914,18 @@ def test_a_full_disk_is_one_line_keeps_the_checkpoint_and_resumes_from_a_copy(tm
 
 @AS_ROOT
 def test_a_disk_that_videos_fill_is_one_line_in_training_and_in_eval(tmp_path):
-    """30 MP4s of ~10 kB fill a real 350 kB tmpfs at the end of training, and again under --eval; then eval.json
-    cannot be written. Each is one line naming the file and ffmpeg's cause; a copy of the run resumes to the end."""
+    """10 MP4s of ~10 kB fill a real 280 kB tmpfs (the run's files take ~220 kB) at the end of training, and again
+    under --eval; then eval.json cannot be written. Each is one line naming the file and ffmpeg's cause; a copy of
+    the run resumes to the end."""
     import shutil
 
     disk = tmp_path / "small"
     disk.mkdir()
-    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=350k", "tmpfs", str(disk)], check=True)
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=280k", "tmpfs", str(disk)], check=True)
     script, at = [sys.executable, os.path.join(HERE, "hjbppo.py")], re.escape(str(disk))
     try:
         proc = subprocess.run([*script, "--num-steps", "256", "--total-timesteps", "512", "--capture-video",
-                               "--eval-episodes", "30", "--run-dir", str(disk), "--run-name", "r"],
+                               "--eval-episodes", "10", "--run-dir", str(disk), "--run-name", "r"],
                               capture_output=True, text=True, check=False)
         assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
         (line,) = proc.stderr.strip().splitlines()  # moviepy's page of ffmpeg output and RecordVideo's note: gone
@@ -930,7 +937,7 @@ def test_a_disk_that_videos_fill_is_one_line_in_training_and_in_eval(tmp_path):
                 with contextlib.suppress(OSError), open(disk / "fill", "wb") as f:
                     while True:
                         f.write(b"x" * 4096)
-            proc = subprocess.run([*script, "--eval", str(disk / "r"), "--eval-episodes", "30", *extra],
+            proc = subprocess.run([*script, "--eval", str(disk / "r"), "--eval-episodes", "10", *extra],
                                   capture_output=True, text=True, check=False)
             assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
             file = rf"{at}/r/videos/eval-seed1-episode-\d+\.mp4" if extra else rf"{at}/r/eval\.json"
@@ -942,8 +949,8 @@ def test_a_disk_that_videos_fill_is_one_line_in_training_and_in_eval(tmp_path):
     shutil.rmtree(tmp_path / "copy" / "videos")
     proc = subprocess.run([*script, "--resume", str(tmp_path / "copy")], capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stderr
-    assert len(json.loads((tmp_path / "copy" / "eval.json").read_text())["returns"]) == 30
-    assert sorted(os.listdir(tmp_path / "copy" / "videos")) == sorted(f"eval-seed1-episode-{i}.mp4" for i in range(30))
+    assert len(json.loads((tmp_path / "copy" / "eval.json").read_text())["returns"]) == 10
+    assert sorted(os.listdir(tmp_path / "copy" / "videos")) == sorted(f"eval-seed1-episode-{i}.mp4" for i in range(10))
     assert [int(r["update"]) for r in read_csv(tmp_path / "copy" / "progress.csv")] == [1, 2]
 
 

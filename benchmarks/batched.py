@@ -47,8 +47,7 @@ UNSUPPORTED = ("seed", "run_name", "resume", "eval", "capture_video")
 
 
 def fail(message, code=2):
-    print(f"batched.py: error: {message}", file=sys.stderr)
-    raise SystemExit(code)
+    hjbppo.fail(message, code, program="batched.py")
 
 
 def parse_args(argv=None):
@@ -302,7 +301,7 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
                                      for e, state, a in zip(envs, ckpt["envs"], seed_args)])
         print(f"resuming {ours.run_dir} at update {ckpt['update']}, step {ckpt['global_step']}")
     elif not os.path.isdir(ours.run_dir):
-        hjbppo.make_run_dir(ours.run_dir, "--run-dir")
+        hjbppo.make_run_dir(ours.run_dir, "--run-dir", program="batched.py")
     if ckpt is None:
         batch_run["obs"] = np.stack([hjbppo.reset_envs(e, a.seed) for e, a in zip(envs, seed_args)])
     for k, (a, env) in enumerate(zip(seed_args, envs)):
@@ -313,7 +312,7 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
         elif os.path.exists(run["dir"]):
             fail(f"{run['dir']} exists but {path} does not; pick another --run-dir or remove it")
         else:
-            hjbppo.make_run_dir(run["dir"], "--run-dir")
+            hjbppo.make_run_dir(run["dir"], "--run-dir", program="batched.py")
         batch_run["runs"].append(run)
         with write_errors_in_one_line(batch_run, ours):  # config.json and the logs' first writes
             hjbppo.open_logs(run, a, {"name": "benchmarks/batched.py", "seeds": ours.seeds}, resumed=ckpt is not None)

@@ -3,8 +3,10 @@
     python benchmarks/plot.py [--results results]
 
 Writes results/figures/ (reward curves: a grid and one PNG per task; HJB losses in both forms; the Bellman loss;
-final return and area under the curve against lambda: lambda_grid.png and lambda_<task>.png) and results/summary.md
-(the table, the per-task verdicts, stability, the across-task verdict, lambda sensitivity). Only finished runs
+final return and area under the curve against lambda: lambda_grid.png and lambda_<task>.png; the clip-apart arm
+beside the study, rewards_clip_apart.png; the fresh SB3 seeds, rewards_sb3_fresh.png) and results/summary.md (the
+table, the per-task verdicts, stability, the across-task verdict, lambda sensitivity, the clip-apart arm, the fresh
+SB3 seeds). Only finished runs
 (eval.json present) count; missing ones are listed. Statistics use rliable's stratified bootstrap
 (95% CIs, 2000 replications, a fixed random state, so the same results give the same numbers).
 """
@@ -32,6 +34,9 @@ STYLE = {"ppo": dict(color="tab:red", ls="--", label="PPO (lambda 0)"),
          "hjbppo": dict(color="tab:blue", ls="-", label="HJBPPO (eq. 6 as printed)"),
          "hjbppo-consistent": dict(color="tab:green", ls="-", label="HJBPPO, consistent form"),
          "sb3-ppo": dict(color="grey", ls="-", label="SB3 PPO (anchor)")}
+STYLE.update({f"{v}-{clip}": {**STYLE[v], "ls": STYLE[v]["ls"] if clip == "joint" else ":",
+                              "label": f"{STYLE[v]['label']}, clip {clip}"} for v in VARIANTS[:3]
+              for clip in ("joint", "apart")})  # the clip-apart figure's two arms
 # The paper's claim per task and the metric that tests it: "significant" and "slight improvement" the final return,
 # "faster convergence" the area under the learning curve, "equal performance" the final return under an
 # equivalence rule (verdict()).
@@ -144,8 +149,18 @@ def bootstrap(scores, func):
 
 def poi(x, y):
     """P(X > Y) per rliable (Mann-Whitney over seeds) with its stratified-bootstrap CI; x, y: [seeds, tasks]."""
-    point, ci = bootstrap((x, y), metrics.probability_of_improvement)
+    point, ci = bootstrap((x, y), probability_of_improvement)
     return float(point), ci.ravel()
+
+
+def probability_of_improvement(x, y):
+    """rliable's metrics.probability_of_improvement, the same numbers: per task the share of seed pairs where x is
+    ahead (ties half; it is the Mann-Whitney U over n * m), averaged over tasks. Counted directly, as rliable's one
+    scipy.stats.mannwhitneyu call per task and bootstrap replicate made it most of plot.py's time."""
+    wins = (x[:, None] > y[None]).sum((0, 1)) + 0.5 * (x[:, None] == y[None]).sum((0, 1))
+    per_task = wins / (len(x) * len(y))
+    per_task[np.isnan(x).any(0) | np.isnan(y).any(0)] = np.nan  # as scipy propagates a NaN
+    return np.mean(per_task)
 
 
 MIN_SEEDS = 3  # below this a bootstrap over seeds is degenerate (one seed: a zero-width CI)
@@ -204,6 +219,14 @@ def curves(runs, key, tasks, ylabel, log=False, variants=VARIANTS, zoom=False):
         ax.axis("off")
     fig.tight_layout()
     return fig
+
+
+def clip_apart_figure(joint, apart, tasks, ylabel):
+    """Per task, each variant's reward curve with the clip joint (the study's runs) and apart, side by side."""
+    arms = {(t, f"{v}-{clip}"): arm[t, v] for clip, arm in (("joint", joint), ("apart", apart)) for t, v in arm
+            if v in VARIANTS[:3]}
+    return curves(arms, "episodic_return", tasks, ylabel, variants=[f"{v}-{clip}" for v in VARIANTS[:3]
+                                                                     for clip in ("joint", "apart")])
 
 
 def lambda_figure(tasks, study, sweep):
@@ -608,6 +631,14 @@ def main(argv=None):
     drawn.update({f"hjb_loss_{form}.png": curves(runs, f"mse_f_{form}", tasks, f"MSE_f ({form} form)", log=True,
                                                  variants=VARIANTS[:3]) for form in ("paper", "consistent")})
     drawn["bellman_loss.png"] = curves(runs, "mse_u", tasks, "MSE_u", log=True)
+    apart, apart_missing = load_arm(args.results, "clip-apart")
+    fresh, fresh_missing = load_arm(args.results, "sb3-fresh")
+    apart_tasks = [t for t in TASKS if any((t, v) in apart for v in VARIANTS[:3])]
+    if apart_tasks:
+        drawn["rewards_clip_apart.png"] = clip_apart_figure(runs, apart, apart_tasks, reward)
+    if fresh:
+        drawn["rewards_sb3_fresh.png"] = curves(fresh, "episodic_return", sorted({t for t, _ in fresh}), reward,
+                                                variants=("ppo", "sb3-ppo"))
     lambda_tasks = [t for t in TASKS if any(k[0] == t for k in sweep)]
     drawn.update({f"lambda_{t}.png": lambda_figure([t], runs, sweep) for t in lambda_tasks})
     if lambda_tasks:
@@ -615,8 +646,6 @@ def main(argv=None):
     for name, fig in drawn.items():
         fig.savefig(os.path.join(figures, name), dpi=110)
         plt.close(fig)
-    apart, apart_missing = load_arm(args.results, "clip-apart")
-    fresh, fresh_missing = load_arm(args.results, "sb3-fresh")
     joint = {k: [scores(r) for r in v] for k, v in runs.items()}
     summary = "\n".join(table(runs, missing) + lambda_section(runs, sweep, sweep_missing) + clip_apart_section(
         joint, {k: [scores(r) for r in v] for k, v in apart.items()}, apart_missing) + fresh_section(

@@ -31,6 +31,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import Logger
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import hjbppo  # noqa: E402  (its file plumbing, write_eval and column names: the plots read both alike)
@@ -128,7 +129,7 @@ def main(argv=None):
         train(args, steps, checkpoint, resumed)
     except OSError as e:  # a full disk: one line; the last checkpoint is whole, the same command resumes
         hjbppo.fail(f"cannot write {e.filename or args.run_dir} ({e.strerror or e}); once that is fixed, the same "
-                    "command resumes", code=1)
+                    "command resumes", code=1, program="sb3_ppo.py")
 
 
 def train(args, steps, checkpoint, resumed):
@@ -136,14 +137,15 @@ def train(args, steps, checkpoint, resumed):
         with open(os.path.join(args.run_dir, "config.json")) as f:
             saved = json.load(f)["args"]
         if any(saved[k] != getattr(args, k) for k in ("env_id", "seed", "total_timesteps")):
-            hjbppo.fail(f"{args.run_dir} holds a run of other arguments ({saved}); pick another --run-dir")
+            hjbppo.fail(f"{args.run_dir} holds a run of other arguments ({saved}); pick another --run-dir",
+                        program="sb3_ppo.py")
         env = make_vec_env(args.env_id, n_envs=1, seed=args.seed)
         model = LoggedPPO.load(checkpoint, env=env, device="cpu")
         model.set_random_seed(args.seed + model.num_timesteps)  # fresh episodes: SB3 saved no env state
         hjbppo.trim_logs(args.run_dir, model.update_count, model.num_timesteps)  # rows past the checkpoint go
         print(f"resuming {args.run_dir} at update {model.update_count}, step {model.num_timesteps}")
     else:
-        hjbppo.make_run_dir(args.run_dir, "--run-dir")
+        hjbppo.make_run_dir(args.run_dir, "--run-dir", program="sb3_ppo.py")
         versions = {name: importlib.metadata.version(name) for name in ("stable_baselines3", "torch", "gymnasium",
                                                                        "mujoco", "numpy")}
         config = {"args": {**vars(args), "algorithm": "stable-baselines3 PPO, MlpPolicy, defaults"}, "steps": steps,
@@ -151,6 +153,7 @@ def train(args, steps, checkpoint, resumed):
         hjbppo.save_file(os.path.join(args.run_dir, "config.json"), json.dumps(config, indent=2).encode())
         model = LoggedPPO("MlpPolicy", make_vec_env(args.env_id, n_envs=1, seed=args.seed), seed=args.seed,
                           device="cpu")
+    model.set_logger(Logger(None, []))  # SB3's values without its default log folder, which it leaves in /tmp
     model.run_dir, model.checkpoint_every = args.run_dir, args.checkpoint_every
     model.files = [open(os.path.join(args.run_dir, name), "a", newline="") for name in ("progress.csv",
                                                                                          "episodes.csv")]

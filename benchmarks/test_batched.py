@@ -39,12 +39,13 @@ def assert_logs_close(ours, theirs, rtol):
             np.testing.assert_allclose(float(a[k]), float(b[k]), rtol=rtol, atol=1e-9, err_msg=k)
 
 
-@pytest.mark.parametrize("flags,seeds", [(["--lambda-hjb", "1"], ["1", "2", "3"]),
+@pytest.mark.parametrize("flags,seeds", [(["--lambda-hjb", "1"], ["1", "3"]),
                                          (["--hjb-form", "consistent"], ["4"]),
                                          (["--lambda-hjb", "1", "--clip-grad", "apart"], ["2", "5"])])
 def test_batch_logs_equal_separate_hjbppo_runs_on_reacher(tmp_path, flags, seeds):
     """Whole processes, two iterations: Reacher's 50-step episodes keep a 1e-7 rounding difference at ~1e-5."""
-    common = ["--env-id", "Reacher-v4", *flags, "--total-timesteps", "4096", "--eval-episodes", "2"]
+    common = ["--env-id", "Reacher-v4", *flags, "--num-steps", "1024", "--total-timesteps", "2048", "--eval-episodes",
+              "2"]
     proc = run(os.path.join(HERE, "batched.py"), "--seeds", *seeds, "--run-dir", str(tmp_path / "batch"), *common)
     assert proc.returncode == 0, proc.stderr
     for seed in seeds:
@@ -54,7 +55,7 @@ def test_batch_logs_equal_separate_hjbppo_runs_on_reacher(tmp_path, flags, seeds
         ours, theirs = tmp_path / "batch" / f"seed{seed}", tmp_path / f"ref{seed}"
         assert_logs_close(read_csv(ours / "progress.csv"), read_csv(theirs / "progress.csv"), rtol=1e-3)
         ep_ours, ep_theirs = read_csv(ours / "episodes.csv"), read_csv(theirs / "episodes.csv")
-        first = [e for e in ep_theirs if int(e["global_step"]) <= 2048]
+        first = [e for e in ep_theirs if int(e["global_step"]) <= 1024]
         assert ep_ours[:len(first)] == first  # the first rollout acts bit for bit as hjbppo.py's
         assert_logs_close(ep_ours, ep_theirs, rtol=1e-3)
         mine, ref_model = (torch.load(d / "model.pt", weights_only=True)["agent"] for d in (ours, theirs))

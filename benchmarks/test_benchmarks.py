@@ -17,6 +17,7 @@ import pytest
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import actor_share  # noqa: E402
+from rliable import metrics  # noqa: E402
 import plot  # noqa: E402
 import reacher_dip  # noqa: E402
 
@@ -59,6 +60,7 @@ def slurm_available():
 
 @pytest.mark.skipif(not slurm_available(), reason="no SLURM here: sbatch/sinfo missing or no controller answers "
                                                   "(bash benchmarks/slurm_cluster.sh starts one)")
+@pytest.mark.xdist_group("local_results")  # one worker sweeps it once
 def test_slurm_launcher_gives_the_local_launchers_results(local_results, tmp_path):
     proc = sweep(*TINY, "--results", str(tmp_path), "--launcher", "slurm", "--time-min", "10", timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -67,17 +69,23 @@ def test_slurm_launcher_gives_the_local_launchers_results(local_results, tmp_pat
         assert run_files(str(tmp_path), "Reacher-v4", variant, 1) == run_files(local_results, "Reacher-v4", variant, 1)
 
 
-def kill_tree(pid):
-    """SIGKILL a process and all its descendants (the sweep's jobs run in sessions of their own, out of its group)."""
-    os.kill(pid, signal.SIGSTOP)  # it starts nothing while its tree is read
-    parents = {}
+def children(pid):
+    """The processes whose parent is `pid`, read from /proc (the sweep's jobs run in sessions of their own)."""
+    kids = []
     for stat in os.listdir("/proc"):
         with contextlib.suppress(OSError, ValueError):
             with open(f"/proc/{stat}/stat") as f:
-                parents[int(stat)] = int(f.read().rsplit(")", 1)[1].split()[1])
+                if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                    kids.append(int(stat))
+    return kids
+
+
+def kill_tree(pid):
+    """SIGKILL a process and all its descendants, out of its process group as they are."""
+    os.kill(pid, signal.SIGSTOP)  # it starts nothing while its tree is read
     tree = [pid]
     for p in tree:
-        tree += [kid for kid, parent in parents.items() if parent == p]
+        tree += children(p)
     for p in tree:
         os.kill(p, signal.SIGKILL)
 
@@ -126,9 +134,10 @@ def test_killed_sb3_run_resumes_from_its_checkpoint(tmp_path):
 
 def test_ctrl_c_checkpoints_the_running_job_and_starts_no_other(tmp_path):
     argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--sb3-tasks", "--seeds", "1", "--lambda-tasks",
-            "--arms", "--total-timesteps", "17000", "--checkpoint-every", "100", "--results", str(tmp_path), "--workers", "1"]
+            "--arms", "--total-timesteps", "12288", "--checkpoint-every", "100", "--results", str(tmp_path), "--workers", "1"]
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "replicate.py"), *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)  # as a terminal's foreground job
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,  # as a terminal's foreground job
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # pytest run under `&`
     progress = tmp_path / "Reacher-v4" / "ppo" / "seed1" / "progress.csv"
     deadline = time.time() + 300
     while time.time() < deadline and not (progress.exists() and len(progress.read_text().splitlines()) > 3):
@@ -142,15 +151,15 @@ def test_ctrl_c_checkpoints_the_running_job_and_starts_no_other(tmp_path):
     log = (tmp_path / ".jobs" / "Reacher-v4" / "ppo" / "seeds1.log").read_text()
     assert log.count("SIGINT: stopping after this step") == 1  # the signal reached the run once, not twice
     logged = len(read_csv(progress))  # no periodic checkpoint at --checkpoint-every 100: this one is the stop's
-    assert f"interrupted at update {logged}/8" in log and logged < 8
+    assert f"interrupted at update {logged}/6" in log and logged < 6
     rerun = sweep(*argv, timeout=300)
     assert rerun.returncode == 0 and "2/2 jobs complete, 0 failed" in rerun.stdout, rerun.stdout + rerun.stderr
-    assert [int(r["update"]) for r in read_csv(progress)] == list(range(1, 9))
+    assert [int(r["update"]) for r in read_csv(progress)] == list(range(1, 7))
 
 
 def test_sb3_run_checkpoints_the_update_it_is_in_on_sigint(tmp_path):
     run = tmp_path / "run"
-    argv = [sys.executable, os.path.join(HERE, "sb3_ppo.py"), "--env-id", "Reacher-v4", "--total-timesteps", "17000",
+    argv = [sys.executable, os.path.join(HERE, "sb3_ppo.py"), "--env-id", "Reacher-v4", "--total-timesteps", "12288",
             "--checkpoint-every", "100", "--run-dir", str(run)]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
@@ -161,15 +170,15 @@ def test_sb3_run_checkpoints_the_update_it_is_in_on_sigint(tmp_path):
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, out + err
     logged = len(read_csv(run / "progress.csv"))  # the update under way finishes, then the checkpoint: no periodic one
-    assert f"interrupted at update {logged};" in err and 3 <= logged < 8 and (run / "checkpoint.zip").exists()
+    assert f"interrupted at update {logged};" in err and 3 <= logged < 6 and (run / "checkpoint.zip").exists()
     resumed = subprocess.run(argv, capture_output=True, text=True, timeout=300, check=False)
     assert resumed.returncode == 0 and f"resuming {run} at update {logged}" in resumed.stdout, resumed.stderr
-    assert [int(r["update"]) for r in read_csv(run / "progress.csv")] == list(range(1, 9))
+    assert [int(r["update"]) for r in read_csv(run / "progress.csv")] == list(range(1, 7))
 
 
 def test_a_run_that_outlives_a_killed_sweep_finishes_and_is_not_trained_twice(tmp_path):
     argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "--sb3-tasks", "--seeds", "1", "--lambda-tasks",
-            "--arms", "--total-timesteps", "61440", "--checkpoint-every", "2", "--results", str(tmp_path), "--workers", "1"]
+            "--arms", "--total-timesteps", "17000", "--checkpoint-every", "2", "--results", str(tmp_path), "--workers", "1"]
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "replicate.py"), *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     run = tmp_path / "Reacher-v4" / "ppo" / "seed1"
@@ -177,15 +186,17 @@ def test_a_run_that_outlives_a_killed_sweep_finishes_and_is_not_trained_twice(tm
     while time.time() < deadline and not ((run / "progress.csv").exists() and
                                           len((run / "progress.csv").read_text().splitlines()) > 3):
         time.sleep(0.05)
-    os.kill(proc.pid, signal.SIGKILL)  # the sweep alone; its run trains on
+    (job,) = children(proc.pid)
+    os.kill(job, signal.SIGSTOP)  # held until the rerun has looked, however fast this machine trains
+    os.kill(proc.pid, signal.SIGKILL)  # the sweep alone; its run lives on
     proc.wait()
     rerun = sweep(*argv, timeout=120)
-    assert not (run / "eval.json").exists(), "the run ended before the rerun could find it busy"
+    os.kill(job, signal.SIGCONT)
     assert rerun.returncode == 1 and "0/1 jobs complete, 0 failed, 1 busy in another process" in rerun.stdout
     while time.time() < deadline and not (run / "eval.json").exists():
         time.sleep(0.2)
     rows = read_csv(run / "progress.csv")
-    assert [int(r["update"]) for r in rows] == list(range(1, 31))  # one writer: every update once, none resumed
+    assert [int(r["update"]) for r in rows] == list(range(1, 9))  # one writer: every update once, none resumed
     final = sweep(*argv, timeout=120)
     assert final.returncode == 0 and ": skipped" in final.stdout
 
@@ -201,6 +212,7 @@ def test_a_failing_run_is_reported_and_the_sweep_goes_on(tmp_path):
 
 
 # ----------------------------------------------------------------------------- statistics
+@pytest.mark.xdist_group("local_results")  # one worker sweeps it once
 def test_scores_match_the_logs_by_hand(local_results):
     d = os.path.join(local_results, "Reacher-v4", "ppo", "seed1")
     (run,) = plot.load(local_results)[0][("Reacher-v4", "ppo")]
@@ -221,6 +233,12 @@ def test_probability_of_improvement_and_verdicts():
     p, (lo, hi) = plot.poi(x, y)
     assert p == pytest.approx(by_hand) and lo <= p <= hi
     assert plot.poi(y + 100, y)[1][0] > 0.5 and plot.poi(y - 100, y)[1][1] < 0.5  # disjoint samples
+    rng = np.random.default_rng(0)  # the counted replacement gives rliable's own numbers, ties and NaNs included
+    for n, m, tasks in itertools.product((1, 3, 10), (2, 10), (1, 4)):
+        a, b = rng.integers(0, 4, (n, tasks)).astype(float), rng.integers(0, 4, (m, tasks)).astype(float)
+        b[0, 0] = np.nan if n == 3 else b[0, 0]
+        ours, theirs = plot.probability_of_improvement(a, b), metrics.probability_of_improvement(a, b)
+        assert ours == theirs or np.isnan(ours) and np.isnan(theirs), (n, m, tasks)
     assert plot.verdict(0.6, 0.9, 10) == "supported" and plot.verdict(0.1, 0.4, 10) == "contradicted"
     assert plot.verdict(0.3, 0.8, 10) == "inconclusive at 10 seeds"
     assert plot.verdict(0.3, 0.8, 10, names=plot.ANCHOR) == "indistinguishable at 10 seeds"
@@ -255,18 +273,22 @@ def test_reacher_dip_curve_and_drawdown_by_hand():
     assert reacher_dip.drawdown(np.array([-60.0, -50, -40])) == 0.0
 
 
+@pytest.mark.xdist_group("local_results")  # one worker sweeps it once
 def test_plot_draws_a_partial_sweep_and_lists_what_is_missing(local_results, tmp_path):
     results = tmp_path / "results"
     shutil.copytree(local_results, results)
     unfinished = results / "Reacher-v4" / "hjbppo" / "seed2"
     shutil.copytree(results / "Reacher-v4" / "hjbppo" / "seed1", unfinished)
     (unfinished / "eval.json").unlink()
+    for arm, task, variant, seed in (("clip-apart", "Reacher-v4", "ppo", 1),
+                                     ("sb3-fresh", "HalfCheetah-v4", "ppo", 21)):
+        shutil.copytree(results / "Reacher-v4" / "ppo" / "seed1", results / arm / task / variant / f"seed{seed}")
     proc = subprocess.run([sys.executable, os.path.join(HERE, "plot.py"), "--results", str(results)],
                           capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stderr
     figures = sorted(os.listdir(results / "figures"))
     assert figures == ["bellman_loss.png", "hjb_loss_consistent.png", "hjb_loss_paper.png", "rewards_Reacher-v4.png",
-                       "rewards_grid.png"]
+                       "rewards_clip_apart.png", "rewards_grid.png", "rewards_sb3_fresh.png"]
     assert all((results / "figures" / f).stat().st_size > 10_000 for f in figures)
     summary = (results / "summary.md").read_text()
     missing = next(line for line in summary.splitlines() if line.startswith("Unfinished or missing runs"))
@@ -321,6 +343,7 @@ def test_across_task_probability_is_the_mean_of_the_per_task_ones():
     assert p == pytest.approx(by_hand) and lo < p < hi
 
 
+@pytest.mark.xdist_group("local_results")  # one worker sweeps it once
 def test_reward_figure_draws_the_seed_means_of_the_csvs(local_results):
     (run,) = plot.load(local_results)[0][("Reacher-v4", "ppo")]
     rows = read_csv(os.path.join(local_results, "Reacher-v4", "ppo", "seed1", "progress.csv"))
@@ -330,6 +353,15 @@ def test_reward_figure_draws_the_seed_means_of_the_csvs(local_results):
     expected = [(float(r["global_step"]), float(r["episodic_return"]) + 1.5) for r in rows]  # mean of r and r + 3
     np.testing.assert_allclose(line.get_xydata(), expected, rtol=1e-6)
     assert line.get_label() == "PPO (lambda 0) (n=2)"
+    other_apart = {**other, "progress": {**other["progress"],
+                                         "episodic_return": other["progress"]["episodic_return"] + 5}}
+    fig = plot.clip_apart_figure({("Reacher-v4", "ppo"): [run]}, {("Reacher-v4", "ppo"): [other_apart]},
+                                 ["Reacher-v4"], "return")
+    joint, apart = fig.axes[0].lines
+    assert joint.get_label() == "PPO (lambda 0), clip joint (n=1)"
+    assert apart.get_label() == "PPO (lambda 0), clip apart (n=1)"
+    np.testing.assert_allclose(joint.get_ydata(), [float(r["episodic_return"]) for r in rows], rtol=1e-6)
+    np.testing.assert_allclose(apart.get_ydata(), [float(r["episodic_return"]) + 8 for r in rows], rtol=1e-6)
 
 
 def test_lambda_runs_go_to_their_own_cells_and_into_the_summary(tmp_path):
