@@ -281,8 +281,9 @@ def test_minibatch_loss_and_step_equal_plain_reference(tmp_path, norm_adv):
     ref_loss = pg + 0.5 * mse_u + 0.3 * mse_f - 0.01 * entropy
     ref_grads = torch.autograd.grad(ref_loss, list(agent.parameters()))
 
-    rollout_mean = hjbppo.numpy_policy_mean(agent)(mb["obs"].numpy())  # the rollout's numpy actor
-    np.testing.assert_allclose(rollout_mean, agent.mean(mb["obs"]).detach().numpy(), rtol=1e-10, atol=1e-12)
+    for actor in (agent, float64_agent(obs_dim=5, act_dim=2, seed=4, norm_obs=False)):  # the rollout's numpy actor
+        rollout_mean = hjbppo.numpy_policy_mean(actor)(mb["obs"].numpy())
+        np.testing.assert_allclose(rollout_mean, actor.mean(mb["obs"]).detach().numpy(), rtol=1e-10, atol=1e-12)
 
     params_before = {name: p.detach().clone() for name, p in agent.named_parameters()}
     loss, parts, got_logprob = hjbppo.minibatch_loss(agent, mb, args)

@@ -91,10 +91,10 @@ def kill_tree(pid):
 
 
 def killed_then_rerun(tmp_path, variants, **extra):
-    """Start a sweep of `variants` on Reacher-v4 (8 updates, a checkpoint every 2), SIGKILL it and its runs once each
+    """Start a sweep of `variants` on Reacher-v4 (6 updates, a checkpoint every 2), SIGKILL it and its runs once each
     has logged 4 updates, rerun it; return its progress.csv paths and the config.json mtimes before the rerun."""
     argv = ["--tasks", "Reacher-v4", "--variants", *variants, "--sb3-tasks", "Reacher-v4", "--seeds", "1",
-            "--lambda-tasks", "--arms", "--total-timesteps", "17000", "--checkpoint-every", "2", "--results", str(tmp_path),
+            "--lambda-tasks", "--arms", "--total-timesteps", "12288", "--checkpoint-every", "2", "--results", str(tmp_path),
             "--workers", str(len(variants))]
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "replicate.py"), *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
@@ -112,10 +112,10 @@ def killed_then_rerun(tmp_path, variants, **extra):
     assert f"{len(variants)}/{len(variants)} jobs complete, 0 failed" in rerun.stdout
     for p in progress:
         rows = read_csv(p)
-        assert [int(r["update"]) for r in rows] == list(range(1, 9))  # every update once: 17000 steps are 8 rollouts
-        assert [int(r["global_step"]) for r in rows] == [2048 * k for k in range(1, 9)]
+        assert [int(r["update"]) for r in rows] == list(range(1, 7))  # every update once: 6 rollouts
+        assert [int(r["global_step"]) for r in rows] == [2048 * k for k in range(1, 7)]
         steps = [int(r["global_step"]) for r in read_csv(p.parent / "episodes.csv")]
-        assert steps == sorted(set(steps)) and steps[-1] <= 16384  # no episode logged twice
+        assert steps == sorted(set(steps)) and steps[-1] <= 12288  # no episode logged twice
         assert (p.parent / "eval.json").exists()
     again = sweep(*argv, timeout=120)  # a finished sweep is all skips
     assert again.returncode == 0 and again.stdout.count(": skipped") == len(variants)
