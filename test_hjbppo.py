@@ -497,6 +497,35 @@ def test_stored_next_obs_at_truncation_is_the_final_obs():
     assert not np.allclose(obs, next_obs)  # the returned obs is the next episode's reset obs
 
 
+def test_collect_rollout_is_a_plain_loop_of_gymnasium_steps():
+    """60 steps on 2 Reacher envs (an episode end at 50) against a loop over gym.make envs: a_t = mu(x_t) + sigma
+    eps_t stored unclipped and clipped for the env, x_{t+1} the real next obs, float32 buffers as SB3's."""
+    args = hjbppo.parse_args(["--env-id", "Reacher-v4", "--num-envs", "2"])
+    envs = hjbppo.make_envs(args)
+    agent = hjbppo.Agent(envs["envs"][0].observation_space.shape[0], 2)
+    with torch.no_grad():
+        agent.actor_logstd.fill_(0.5)  # wide enough that the clip to [-1, 1] acts
+    eps = torch.randn((60, 2, 2), generator=torch.Generator().manual_seed(3))
+    rollout, last_obs, episodes = hjbppo.collect_rollout(envs, agent, hjbppo.reset_envs(envs, 7), eps)
+    refs = [gym.make("Reacher-v4") for _ in range(2)]
+    obs = np.stack([r.reset(seed=7 + i)[0] for i, r in enumerate(refs)]).astype(np.float32)
+    for t in range(60):
+        np.testing.assert_array_equal(rollout["obs"][t], obs)
+        with torch.no_grad():
+            action = (agent.mean(torch.from_numpy(obs)) + agent.actor_logstd.exp() * eps[t]).numpy()
+        np.testing.assert_allclose(rollout["actions"][t], action, rtol=1e-5, atol=1e-6)
+        steps = [r.step(np.clip(rollout["actions"][t, i], -1, 1)) for i, r in enumerate(refs)]
+        np.testing.assert_array_equal(rollout["next_obs"][t], np.stack([s[0] for s in steps]).astype(np.float32))
+        np.testing.assert_array_equal(rollout["rewards"][t], np.array([s[1] for s in steps], np.float32))
+        np.testing.assert_array_equal(rollout["truncations"][t], [s[3] for s in steps])
+        obs = np.stack([r.reset()[0] if s[2] or s[3] else s[0] for r, s in zip(refs, steps)]).astype(np.float32)
+    np.testing.assert_array_equal(last_obs.astype(np.float32), obs)  # the obs to act on next
+    assert (np.abs(rollout["actions"]) > 1).any() and [e[0] for e in episodes] == [100, 100]  # (t + 1) * N
+    assert {k: v.dtype for k, v in rollout.items()} == {**{k: np.float32 for k in ("obs", "next_obs", "actions",
+                                                                                      "rewards")},
+                                                       "terminations": bool, "truncations": bool}
+
+
 def vector_envs(monkeypatch=None):
     """Gymnasium's own vector stack, which hjbppo.make_envs / reset_envs / step_envs replace (SyncVectorEnv with
     SAME_STEP autoreset inside RecordEpisodeStatistics), behind the same three functions: the reference for the
@@ -971,6 +1000,8 @@ def test_resume_after_a_kill_without_checkpoint_redoes_the_lost_updates_once(tmp
     hjbppo.train(hjbppo.parse_args(["--resume", run_dir, "--total-timesteps", "512"]))
     full = progress_without_timing(run_dir)
     full_episodes = read_csv(os.path.join(run_dir, "episodes.csv"))
+    alone = hjbppo.train(run_args(tmp_path / "alone", "--total-timesteps", "512"))  # never stopped
+    assert full == progress_without_timing(alone) and full_episodes == read_csv(os.path.join(alone, "episodes.csv"))
     with open(os.path.join(run_dir, "checkpoint.pt"), "wb") as f:  # as if killed after update 4, checkpoint at 2
         f.write(early)
     os.remove(os.path.join(run_dir, "eval.json"))  # a run killed there never evaluated
