@@ -660,10 +660,11 @@ def test_a_seed_fixes_the_run_and_another_seed_changes_every_draw(tmp_path):
 
 
 def test_num_envs_multiplies_the_batch(tmp_path):
-    run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "1024", "--num-envs", "2", "--learning-rate", "1e-3"))
+    run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "1024", "--num-envs", "2", "--learning-rate", "1e-3",
+                                    "--critic-learning-rate", "5e-4"))
     rows = read_csv(os.path.join(run_dir, "progress.csv"))
     assert [int(r["global_step"]) for r in rows] == [256, 512, 768, 1024]  # 128 steps x 2 envs per update
-    assert [float(r["learning_rate"]) for r in rows] == [1e-3] * 4  # constant, as SB3's default
+    assert [float(r["learning_rate"]) for r in rows] == [1e-3] * 4  # the actor's alpha_1, constant as SB3's
     episodes = read_csv(os.path.join(run_dir, "episodes.csv"))
     assert len(episodes) == 2 * (1024 // 2 // 50)  # each env finishes a 50-step Reacher episode every 50 steps
 
@@ -792,9 +793,19 @@ def test_non_finite_loss_stops_with_message_and_keeps_logs(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         hjbppo.train(run_args(tmp_path, "--total-timesteps", "256", "--learning-rate", "1e30"))
     assert exc.value.code == 1
-    assert "non-finite" in capsys.readouterr().err
     (run_dir,) = os.listdir(tmp_path)
+    (line,) = capsys.readouterr().err.strip().splitlines()[-1:]
+    assert "non-finite" in line and line.endswith(f"lower --learning-rate or --lambda-hjb. Logs so far are in "
+                                                  f"{tmp_path / run_dir}")
     assert len(read_csv(tmp_path / run_dir / "progress.csv")) >= 1
+
+
+@pytest.mark.parametrize("every,at", [("2", [2, 4, 5]), ("0", [5])])
+def test_checkpoints_every_k_updates_and_at_the_end(tmp_path, monkeypatch, every, at):
+    saved, checkpoint = [], hjbppo.checkpoint
+    monkeypatch.setattr(hjbppo, "checkpoint", lambda run, *a: saved.append(run["update"]) or checkpoint(run, *a))
+    hjbppo.train(run_args(tmp_path, "--total-timesteps", "640", "--checkpoint-every", every))  # 5 updates of 128
+    assert saved == at
 
 
 # ----------------------------------------------------------------------------- checkpoints, resume, eval
