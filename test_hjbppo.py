@@ -521,9 +521,8 @@ def test_collect_rollout_is_a_plain_loop_of_gymnasium_steps():
         obs = np.stack([r.reset()[0] if s[2] or s[3] else s[0] for r, s in zip(refs, steps)]).astype(np.float32)
     np.testing.assert_array_equal(last_obs.astype(np.float32), obs)  # the obs to act on next
     assert (np.abs(rollout["actions"]) > 1).any() and [e[0] for e in episodes] == [100, 100]  # (t + 1) * N
-    assert {k: v.dtype for k, v in rollout.items()} == {**{k: np.float32 for k in ("obs", "next_obs", "actions",
-                                                                                      "rewards")},
-                                                       "terminations": bool, "truncations": bool}
+    floats, flags = ("obs", "next_obs", "actions", "rewards"), ("terminations", "truncations")
+    assert {k: v.dtype for k, v in rollout.items()} == {**dict.fromkeys(floats, np.float32), **dict.fromkeys(flags, bool)}
 
 
 def vector_envs(monkeypatch=None):
@@ -803,7 +802,11 @@ def test_non_finite_loss_stops_with_message_and_keeps_logs(tmp_path, capsys):
 @pytest.mark.parametrize("every,at", [("2", [2, 4, 5]), ("0", [5])])
 def test_checkpoints_every_k_updates_and_at_the_end(tmp_path, monkeypatch, every, at):
     saved, checkpoint = [], hjbppo.checkpoint
-    monkeypatch.setattr(hjbppo, "checkpoint", lambda run, *a: saved.append(run["update"]) or checkpoint(run, *a))
+
+    def spy(run, *rest):
+        saved.append(run["update"])
+        checkpoint(run, *rest)
+    monkeypatch.setattr(hjbppo, "checkpoint", spy)
     hjbppo.train(run_args(tmp_path, "--total-timesteps", "640", "--checkpoint-every", every))  # 5 updates of 128
     assert saved == at
 

@@ -6,9 +6,8 @@ Writes results/figures/ (reward curves: a grid and one PNG per task; HJB losses 
 final return and area under the curve against lambda: lambda_grid.png and lambda_<task>.png; the clip-apart arm
 beside the study, rewards_clip_apart.png; the fresh SB3 seeds, rewards_sb3_fresh.png) and results/summary.md (the
 table, the per-task verdicts, stability, the across-task verdict, lambda sensitivity, the clip-apart arm, the fresh
-SB3 seeds). Only finished runs
-(eval.json present) count; missing ones are listed. Statistics use rliable's stratified bootstrap
-(95% CIs, 2000 replications, a fixed random state, so the same results give the same numbers).
+SB3 seeds). Only finished runs (eval.json present) count; missing ones are listed. Statistics use rliable's
+stratified bootstrap (95% CIs, 2000 replications, a fixed random state, so the same results give the same numbers).
 """
 import argparse
 import csv
