@@ -522,7 +522,8 @@ def test_collect_rollout_is_a_plain_loop_of_gymnasium_steps():
     np.testing.assert_array_equal(last_obs.astype(np.float32), obs)  # the obs to act on next
     assert (np.abs(rollout["actions"]) > 1).any() and [e[0] for e in episodes] == [100, 100]  # (t + 1) * N
     floats, flags = ("obs", "next_obs", "actions", "rewards"), ("terminations", "truncations")
-    assert {k: v.dtype for k, v in rollout.items()} == {**dict.fromkeys(floats, np.float32), **dict.fromkeys(flags, bool)}
+    want = {**dict.fromkeys(floats, np.float32), **dict.fromkeys(flags, bool)}
+    assert {k: v.dtype for k, v in rollout.items()} == want
 
 
 def vector_envs(monkeypatch=None):
