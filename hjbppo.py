@@ -545,8 +545,8 @@ def open_logs(run, args, engine, resumed):  # config.json, TensorBoard and the C
         trim_logs(run["dir"], run["update"], run["global_step"])
     config = {"args": vars(args), "engine": engine, "env_version": args.env_id[-2:]}  # a resume may extend the run
     config.update(dt=args.dt, lambda_hjb=args.lambda_hjb)  # HJBPPO
-    config["versions"] = {"python": sys.version.split()[0], **{n: importlib.metadata.version(n) for n in (
-        "torch", "gymnasium", "mujoco", "numpy")}}
+    config["versions"] = {"python": sys.version.split()[0], "cpu": torch.backends.cpu.get_cpu_capability(), **{
+        n: importlib.metadata.version(n) for n in ("torch", "gymnasium", "mujoco", "numpy")}}  # cpu: float32 kernels
     save_file(os.path.join(run["dir"], "config.json"), json.dumps(config, indent=2).encode())
     from torch.utils.tensorboard import SummaryWriter  # late: slow to import; purge_step hides redone steps
     run["writer"] = SummaryWriter(run["dir"], purge_step=run["global_step"] + 1 if resumed else None)

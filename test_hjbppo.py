@@ -628,6 +628,7 @@ def test_short_real_run_writes_everything(tmp_path, env_id, lam):
         assert sum(int(e["episodic_length"]) for e in episodes) <= 256
     config = json.loads(open_text(run_dir, "config.json"))
     assert config["lambda_hjb"] == float(lam) and config["dt"] == gym.make(env_id).unwrapped.dt
+    assert config["versions"]["cpu"] == torch.backends.cpu.get_cpu_capability()  # float32 results depend on it
     assert any(f.startswith("events") for f in os.listdir(run_dir))
 
 

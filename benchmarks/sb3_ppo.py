@@ -148,6 +148,7 @@ def train(args, steps, checkpoint, resumed):
         hjbppo.make_run_dir(args.run_dir, "--run-dir", program="sb3_ppo.py")
         versions = {name: importlib.metadata.version(name) for name in ("stable_baselines3", "torch", "gymnasium",
                                                                        "mujoco", "numpy")}
+        versions["cpu"] = torch.backends.cpu.get_cpu_capability()  # as hjbppo.py records it
         config = {"args": {**vars(args), "algorithm": "stable-baselines3 PPO, MlpPolicy, defaults"}, "steps": steps,
                   "versions": versions}
         hjbppo.save_file(os.path.join(args.run_dir, "config.json"), json.dumps(config, indent=2).encode())

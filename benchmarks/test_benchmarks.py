@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
@@ -171,6 +172,8 @@ def test_sb3_run_checkpoints_the_update_it_is_in_on_sigint(tmp_path):
     assert proc.returncode == 130, out + err
     logged = len(read_csv(run / "progress.csv"))  # the update under way finishes, then the checkpoint: no periodic one
     assert f"interrupted at update {logged};" in err and 3 <= logged < 6 and (run / "checkpoint.zip").exists()
+    config = json.loads((run / "config.json").read_text())
+    assert config["versions"]["cpu"] == torch.backends.cpu.get_cpu_capability()
     resumed = subprocess.run(argv, capture_output=True, text=True, timeout=300, check=False)
     assert resumed.returncode == 0 and f"resuming {run} at update {logged}" in resumed.stdout, resumed.stderr
     assert [int(r["update"]) for r in read_csv(run / "progress.csv")] == list(range(1, 7))
