@@ -392,14 +392,14 @@ def check_machine(args):  # what the machine must offer (device, renderer), chec
                  "install moviepy and libegl1 (MUJOCO_GL=egl) or libosmesa6 (MUJOCO_GL=osmesa), see docs/usage.md")
     return args
 
-def quiet_libraries():  # notes that are not the user's: Gymnasium's on v4, RecordVideo's and MuJoCo's on failures
+def quiet_libraries():  # notes that are not the user's: Gymnasium's on v4, RecordVideo's and MuJoCo's
     def mujoco_warning(message):  # reported in one line, the v4 models' deprecated attributes
         if "deprecated" not in message:
             print(message, file=sys.stderr)
     def thread_error(hook_args):  # TensorBoard's writer thread on a full disk: its next write raises it in train
         if type(hook_args.thread).__name__ != "_AsyncWriterThread":
             threading.__excepthook__(hook_args)
-    warnings.filterwarnings("ignore", r".*(is out of date|Unable to save last video)")
+    warnings.filterwarnings("ignore", r".*(is out of date|Unable to save last video|Overwriting existing videos)")
     threading.excepthook = thread_error
     if importlib.util.find_spec("mujoco"):
         __import__("mujoco").set_mju_user_warning(mujoco_warning)

@@ -1349,7 +1349,7 @@ def test_four_training_iterations_equal_stable_baselines3_learn(tmp_path, monkey
 
 
 # ----------------------------------------------------------------------------- videos, W&B, v5
-def test_capture_video_records_every_evaluation_episode_named_by_its_seed(tmp_path):
+def test_capture_video_records_every_evaluation_episode_named_by_its_seed(tmp_path, recwarn):
     import imageio
 
     run_dir = hjbppo.train(run_args(tmp_path, "--total-timesteps", "128", "--eval-episodes", "2", "--capture-video"))
@@ -1358,6 +1358,7 @@ def test_capture_video_records_every_evaluation_episode_named_by_its_seed(tmp_pa
     frames_per_episode = gym.make("Reacher-v4").spec.max_episode_steps + 1  # the reset frame, then one per step
     files = sorted(os.listdir(os.path.join(run_dir, "videos")))
     assert files == ["eval-seed1-episode-0.mp4", "eval-seed1-episode-1.mp4", "eval-seed7-episode-0.mp4"]
+    assert not [w for w in recwarn if "Overwriting" in str(w.message)]  # RecordVideo's note on a folder in use
     first = {}
     for name in files:
         with imageio.get_reader(os.path.join(run_dir, "videos", name), "ffmpeg") as reader:
