@@ -20,6 +20,8 @@ import hjbppo  # noqa: E402
 from test_hjbppo import assert_same_run, vector_envs  # noqa: E402
 
 TIMING = {"sps", "rollout_s", "update_s"}
+# batched.py silences torch's note on its gradient views at import; pytest restores the filters after collection
+pytestmark = pytest.mark.filterwarnings("ignore:grad and param do not obey the gradient layout contract")
 
 
 def read_csv(path):
