@@ -603,6 +603,172 @@ def fresh_section(fresh, missing):
     return out + missing_line("fresh-seed runs", missing)
 
 
+STEP_SEEDS, PILOT_SEEDS, STEP_UPDATES = tuple(range(41, 71)), tuple(range(101, 111)), 40
+STEP_GRID = {"lr": ("2.5e-4", "2e-4", "1.5e-4", "1e-4"), "clip": ("0.15", "0.1", "0.05")}  # the pilot's values
+STEP_ARMS = ()  # the four smaller-step arms, chosen from the pilot by rule 3
+STEP_DIP = 5.0  # the dip test's threshold (results/README.md, "The Reacher dip on fresh seeds")
+STEP_RULES = [
+    "Rules (fixed before any run of the arm, and rule 3's pick from the pilot before its first run at seeds "
+    f"{STEP_SEEDS[0]}-{STEP_SEEDS[-1]}). On Reacher-v4 no HJBPPO run dips early and most PPO runs do; HJBPPO's "
+    "actor also takes smaller steps there. The question: does PPO with its actor's step cut to HJBPPO's size stop "
+    "dipping too?",
+    f"1. Arms, on Reacher-v4 for 81,920 steps ({STEP_UPDATES} updates of 2048: the dip window), with the study's "
+    "settings and the clip joint, as in the dip test (HJBPPO's smaller step on Reacher-v4 is as small with the clip "
+    "apart, so the joint clip is not what sets it): `ppo`, `hjbppo` (eq. 6) and `hjbppo-consistent` at Table 2's "
+    "lambda, and four PPO arms with a smaller actor step: two with a lower actor learning rate, `ppo-lr<alpha_1>` "
+    "(the critic keeps 3e-4, as HJBPPO's does), and two with a smaller clip range, `ppo-clip<epsilon>`. Runs in "
+    "results/reacher-step/Reacher-v4/<arm>/seed<k>/.",
+    f"2. A run's step: the median of its approx_kl over updates 1-{STEP_UPDATES}; an arm's step: the median over its "
+    "seeds.",
+    f"3. The pilot, seeds {PILOT_SEEDS[0]}-{PILOT_SEEDS[-1]} (outside the test), in results/reacher-step-pilot/: "
+    "`ppo`, `hjbppo`, `ppo-lr` at " + ", ".join(STEP_GRID["lr"]) + " and `ppo-clip` at " + ", ".join(
+        STEP_GRID["clip"]) + ". For each knob the two arms are the grid values whose steps lie nearest to hjbppo's "
+    "pilot step on either side (the smallest step above it and the largest below it), so that they bracket it. A "
+    "knob whose grid does not bracket it gets one more value in that direction, run in the pilot.",
+    f"4. The test: every arm on seeds {STEP_SEEDS[0]}-{STEP_SEEDS[-1]} ({len(STEP_SEEDS)} seeds, none of them run "
+    f"before). A run dips if its drawdown (the dip test's) exceeds {STEP_DIP:g}.",
+    "5. Verdicts: Fisher's exact test (two-sided, alpha 0.05) of the dip counts of each smaller-step arm against "
+    "`ppo` and against `hjbppo`. An arm is *like HJBPPO* where it dips significantly less often than `ppo` and not "
+    "significantly more often than `hjbppo`; *like PPO* where it does not dip significantly less often than `ppo` "
+    "and dips significantly more often than `hjbppo`. The README's one-gain line then says: **the step explains "
+    "it** where all four arms are like HJBPPO; **not the step** where all four are like PPO; **partly** otherwise.",
+    f"6. Reported with the verdict, per arm: dips, the Fisher p values, the step (rule 2), the area under the curve "
+    f"over the {STEP_UPDATES} updates (the mean 50-episode running return, as the study's) and the return at update "
+    f"{STEP_UPDATES} (the 50-episode running return), means with 95% bootstrap CIs."]
+
+
+def update_curve(global_step, returns, updates=STEP_UPDATES, n_steps=2048):
+    """Mean return of the episodes that end in each update; an episode ending at step s is in update ceil(s / n).
+    NaN for an update in which no episode ends."""
+    update = (np.asarray(global_step, dtype=int) - 1) // n_steps + 1
+    return np.array([np.mean(returns[update == k]) if (update == k).any() else np.nan for k in range(1, updates + 1)])
+
+
+def early_drawdown(run):
+    """The dip test's drawdown: the largest fall of the per-update curve over the first 40 updates below its
+    running maximum (updates in which no episode ends left out)."""
+    curve = update_curve(run["episodes"]["global_step"], run["episodes"]["episodic_return"])
+    return drawdown(curve[~np.isnan(curve)])
+
+
+def step_scores(run):
+    """Rule 2's step, rule 4's drawdown, and rule 6's area under the curve and return at the last update."""
+    ret = run["progress"]["episodic_return"][:STEP_UPDATES]
+    return {"step": float(np.median(run["progress"]["approx_kl"][:STEP_UPDATES])), "drawdown": early_drawdown(run),
+            "auc": float(np.nanmean(ret)), "last": float(ret[-1]), "seed": run["seed"]}
+
+
+def load_step(results, arm, variants, seeds):
+    planned = [("Reacher-v4", v, seeds) for v in variants]
+    return load_cells(results, [(("Reacher-v4", v), os.path.join(results, arm, "Reacher-v4", v)) for v in variants],
+                      planned)
+
+
+def fisher(a, b, n_a, n_b):
+    from scipy.stats import fisher_exact
+
+    return float(fisher_exact([[a, n_a - a], [b, n_b - b]])[1])
+
+
+def step_pilot_table(results):
+    variants = ["ppo", "hjbppo", *(f"ppo-{k}{v}" for k in STEP_GRID for v in STEP_GRID[k])]
+    runs, missing = load_step(results, "reacher-step-pilot", variants, PILOT_SEEDS)
+    out = ["", f"The pilot (rule 3; seeds {PILOT_SEEDS[0]}-{PILOT_SEEDS[-1]}): each arm's step, and its ratio to "
+           "hjbppo's.", "", "| arm | seeds | step (median approx_kl) | step / hjbppo's | dips |",
+           "|---|---|---|---|---|"]
+    s = {v: [step_scores(r) for r in runs.get(("Reacher-v4", v), [])] for v in variants}
+    ref = np.median([g["step"] for g in s["hjbppo"]]) if s["hjbppo"] else np.nan
+    for v in variants:
+        if s[v]:
+            step = np.median([g["step"] for g in s[v]])
+            dips = sum(g["drawdown"] > STEP_DIP for g in s[v])
+            out.append(f"| {v} | {len(s[v])} | {step:.2g} | {step / ref:.2f} | {dips} of {len(s[v])} |")
+    return out + missing_line("pilot runs", missing)
+
+
+def step_section(results):
+    """The Reacher-v4 step test: its rules, the pilot, and per arm the dips, Fisher's tests and what the step costs."""
+    out = ["", "## The Reacher-v4 dip and the policy's step", "", *"\n\n".join(STEP_RULES).split("\n")]
+    out += step_pilot_table(results)
+    variants = ["ppo", "hjbppo", "hjbppo-consistent", *STEP_ARMS]
+    runs, missing = load_step(results, "reacher-step", variants, STEP_SEEDS)
+    s = {v: [step_scores(r) for r in runs.get(("Reacher-v4", v), [])] for v in variants}
+    if not STEP_ARMS or not all(s.values()):
+        return out + ["", "(the test's arms have not all finished yet)"] + missing_line("step-test runs", missing)
+    dips = {v: sum(g["drawdown"] > STEP_DIP for g in s[v]) for v in variants}
+    out += ["", f"The test (rules 4-6; seeds {STEP_SEEDS[0]}-{STEP_SEEDS[-1]}):", "",
+            "| arm | seeds | dips | Fisher p vs ppo | Fisher p vs hjbppo | step (median approx_kl) | step / hjbppo's | "
+            f"area under curve [95% CI] | return at update {STEP_UPDATES} [95% CI] | reading |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    ref = np.median([g["step"] for g in s["hjbppo"]])
+    readings = []
+    for v in variants:
+        n = len(s[v])
+        p_ppo = fisher(dips[v], dips["ppo"], n, len(s["ppo"]))
+        p_hjb = fisher(dips[v], dips["hjbppo"], n, len(s["hjbppo"]))
+        fewer, more = dips[v] / n < dips["ppo"] / len(s["ppo"]), dips[v] / n > dips["hjbppo"] / len(s["hjbppo"])
+        reading = ""
+        if v in STEP_ARMS:
+            like_hjb = fewer and p_ppo < 0.05 and not (more and p_hjb < 0.05)
+            like_ppo = not (fewer and p_ppo < 0.05) and more and p_hjb < 0.05
+            reading = "like HJBPPO" if like_hjb else "like PPO" if like_ppo else "between"
+            readings.append(reading)
+        cells = []
+        for metric in ("auc", "last"):
+            m, ci = bootstrap(np.array([[g[metric]] for g in s[v]]), lambda x: np.array([np.mean(x)]))
+            cells.append(f"{m[0]:.1f} [{ci[0][0]:.1f}, {ci[1][0]:.1f}]")
+        step = np.median([g["step"] for g in s[v]])
+        out.append(f"| {v} | {n} | {dips[v]} of {n} | " + (f"{p_ppo:.2g}" if v != "ppo" else "") + " | " +
+                   (f"{p_hjb:.2g}" if v != "hjbppo" else "") + f" | {step:.2g} | {step / ref:.2f} | " +
+                   " | ".join(cells) + f" | {reading} |")
+    word = "the step explains it" if all(r == "like HJBPPO" for r in readings) else \
+        "not the step" if all(r == "like PPO" for r in readings) else "partly"
+    return out + ["", f"Verdict (rule 5): **{word}**."] + missing_line("step-test runs", missing)
+
+
+EARLY_DIP_RULE = (
+    "Rule (fixed before it was computed on any task but Reacher-v4): a run's relative drawdown is the dip test's "
+    "drawdown (the largest fall of the per-update mean return below its running maximum over updates "
+    f"1-{STEP_UPDATES}, "
+    "updates in which no episode ends left out) divided by the task's range, PPO's mean final return minus the "
+    "initial-policy score (the study's, as the IQM's). A run dips if its relative drawdown exceeds "
+    f"{STEP_DIP:g} / (Reacher-v4's range), so that on Reacher-v4 the rule is the dip test's (drawdown > {STEP_DIP:g}) "
+    "exactly. Per task, for the study's runs and the clip-apart arm's: dips per variant and Fisher's exact test "
+    "(two-sided) against PPO of the same clip; *fewer dips* or *more dips* where p < 0.05.")
+
+
+def early_dip_section(study, apart, joint_scores, results):
+    """The scale-free early-dip rule on every task, both clips; and its agreement with the dip test on Reacher-v4."""
+    tasks = [t for t in TASKS if all((t, v) in joint_scores for v in VARIANTS[:3])]
+    out = ["", "## Early dips on every task (exploratory)", "", EARLY_DIP_RULE]
+    if "Reacher-v4" not in tasks:
+        return out + ["", "(Reacher-v4 has not finished runs of every variant yet)"]
+    init, ppo_final = normaliser(joint_scores, tasks)
+    scale = dict(zip(tasks, ppo_final - init))
+    threshold = STEP_DIP / scale["Reacher-v4"]
+    dip_runs, _ = load_cells(results, [(("Reacher-v4", v), os.path.join(results, "reacher-dip", "Reacher-v4", v))
+                                       for v in ("ppo", "hjbppo", "sb3-ppo")], [])
+    pairs = [(early_drawdown(r) / scale["Reacher-v4"] > threshold, early_drawdown(r) > STEP_DIP)
+             for group in dip_runs.values() for r in group]
+    out += ["", f"Threshold: {threshold:.4f} of the range (Reacher-v4's range {scale['Reacher-v4']:.1f}). On the dip "
+            f"test's {len(pairs)} runs the two rules agree on {sum(a == b for a, b in pairs)}.", "",
+            "| task | clip | ppo dips | hjbppo dips | Fisher p | hjbppo-consistent dips | Fisher p |",
+            "|---|---|---|---|---|---|---|"]
+    for task in tasks:
+        for clip, arm in (("joint", study), ("apart", apart)):
+            if not all((task, v) in arm for v in VARIANTS[:3]):
+                continue
+            d = {v: [early_drawdown(r) / scale[task] > threshold for r in arm[task, v]] for v in VARIANTS[:3]}
+            cells = [f"{sum(d['ppo'])} of {len(d['ppo'])}"]
+            for v in VARIANTS[1:3]:
+                p = fisher(sum(d[v]), sum(d["ppo"]), len(d[v]), len(d["ppo"]))
+                word = "" if p >= 0.05 else " fewer dips" if sum(d[v]) / len(d[v]) < sum(d["ppo"]) / len(d["ppo"]) \
+                    else " more dips"
+                cells += [f"{sum(d[v])} of {len(d[v])}", f"{p:.2g}{word}"]
+            out.append(f"| {task} | {clip} | " + " | ".join(cells) + " |")
+    return out
+
+
 def missing_line(what, missing):
     """One line listing the unfinished runs, grouped by cell: 'Hopper-v4/ppo seeds 1 2 3'."""
     cells = {}
@@ -648,7 +814,8 @@ def main(argv=None):
     joint = {k: [scores(r) for r in v] for k, v in runs.items()}
     summary = "\n".join(table(runs, missing) + lambda_section(runs, sweep, sweep_missing) + clip_apart_section(
         joint, {k: [scores(r) for r in v] for k, v in apart.items()}, apart_missing) + fresh_section(
-        fresh, fresh_missing)) + "\n"
+        fresh, fresh_missing) + step_section(args.results) + early_dip_section(runs, apart, joint, args.results))
+    summary += "\n"
     with open(os.path.join(args.results, "summary.md"), "w") as f:
         f.write(summary)
     print(summary)

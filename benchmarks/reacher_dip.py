@@ -21,21 +21,10 @@ import numpy as np
 from scipy import stats
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from plot import load, poi  # noqa: E402
+from plot import drawdown, load, poi, update_curve  # noqa: E402
 
 N_STEPS, UPDATES, DIP = 2048, 40, 5.0
 VARIANTS = ("ppo", "hjbppo", "sb3-ppo")
-
-
-def update_curve(global_step, returns, updates=UPDATES, n_steps=N_STEPS):
-    """Mean return of the episodes that end in each update; an episode ending at step s is in update ceil(s / n)."""
-    update = (np.asarray(global_step, dtype=int) - 1) // n_steps + 1
-    return np.array([np.mean(returns[update == k]) for k in range(1, updates + 1)])
-
-
-def drawdown(curve):
-    """The largest fall of the curve below its running maximum."""
-    return float(np.max(np.maximum.accumulate(curve) - curve))
 
 
 def main(results):

@@ -31,6 +31,7 @@ import concurrent.futures
 import contextlib
 import fcntl
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -44,6 +45,25 @@ TASKS = ("HalfCheetah-v4", "Ant-v4", "Reacher-v4", "Swimmer-v4", "InvertedDouble
          "HumanoidStandup-v4", "InvertedPendulum-v4", "Hopper-v4", "Walker2d-v4")  # the paper's ten
 VARIANT_FLAGS = {"ppo": ["--lambda-hjb", "0"], "hjbppo": [], "hjbppo-consistent": ["--hjb-form", "consistent"]}
 VARIANTS = (*VARIANT_FLAGS, "sb3-ppo")
+# PPO with a smaller actor step (the Reacher-v4 step test, results/README.md): ppo-lr<alpha_1> lowers the actor's Adam
+# stepsize alone (the critic keeps Table 1's 3e-4, as HJBPPO's does), ppo-clip<epsilon> the clip range
+STEP_VARIANT = re.compile(r"ppo-(lr|clip)(\d+(\.\d*)?(e-?\d+)?)")
+
+
+def variant_flags(variant):
+    """hjbppo.py's flags of a variant: one of VARIANT_FLAGS, or a smaller-step PPO (STEP_VARIANT)."""
+    if variant in VARIANT_FLAGS:
+        return VARIANT_FLAGS[variant]
+    knob, value = STEP_VARIANT.fullmatch(variant).group(1, 2)
+    return ["--lambda-hjb", "0", *({"lr": ["--learning-rate", value, "--critic-learning-rate", "3e-4"],
+                                   "clip": ["--clip-coef", value]}[knob])]
+
+
+def variant_name(text):  # argparse type of --variants
+    if text in VARIANTS or STEP_VARIANT.fullmatch(text):
+        return text
+    raise argparse.ArgumentTypeError(f"unknown variant {text}; pick from {', '.join(VARIANTS)}, ppo-lr<alpha_1> or "
+                                     "ppo-clip<epsilon>")
 SB3_TASKS = ("HalfCheetah-v4", "Reacher-v4")
 LAMBDA_TASKS = ("HalfCheetah-v4", "Reacher-v4", "Hopper-v4")  # one per claim group with a large Table 2 lambda
 ARMS = {"sb3-fresh": {"tasks": ("HalfCheetah-v4",), "variants": ("ppo", "sb3-ppo"), "flags": []},  # the anchor, anew
@@ -54,7 +74,8 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=list(TASKS))
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), type=variant_name,
+                   help="also ppo-lr<alpha_1> and ppo-clip<epsilon>: PPO with a smaller actor step")
     p.add_argument("--sb3-tasks", nargs="*", default=list(SB3_TASKS), help="the tasks sb3-ppo runs on")
     p.add_argument("--seeds", nargs="+", type=int, default=list(range(1, 11)))
     p.add_argument("--total-timesteps", type=int, default=1_000_000)
@@ -219,7 +240,8 @@ def job_path(results, task, variant, seeds, lam, arm, suffix):
 def command(task, variant, seeds, lam, arm, total_timesteps, results, checkpoint_every, engine):
     """The job's command line; a run killed before its first checkpoint is deleted here, to start over."""
     run_dir = run_dir_of(results, task, variant, seeds[0], lam, arm)
-    flags = VARIANT_FLAGS.get(variant, []) + ([] if lam is None else ["--lambda-hjb", f"{lam:g}"])
+    flags = [] if variant == "sb3-ppo" else variant_flags(variant)
+    flags += [] if lam is None else ["--lambda-hjb", f"{lam:g}"]
     flags += [] if arm is None or variant == "sb3-ppo" else ARMS[arm]["flags"]
     if variant != "sb3-ppo" and engine == "batched":
         cell = os.path.dirname(run_dir)
