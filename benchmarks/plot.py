@@ -605,7 +605,7 @@ def fresh_section(fresh, missing):
 
 STEP_SEEDS, PILOT_SEEDS, STEP_UPDATES = tuple(range(41, 71)), tuple(range(101, 111)), 40
 STEP_GRID = {"lr": ("2.5e-4", "2e-4", "1.5e-4", "1e-4"), "clip": ("0.15", "0.1", "0.05")}  # the pilot's values
-STEP_ARMS = ()  # the four smaller-step arms, chosen from the pilot by rule 3
+STEP_ARMS = ("ppo-lr2e-4", "ppo-lr1.5e-4", "ppo-clip0.15", "ppo-clip0.1")  # rule 3 on the pilot
 STEP_DIP = 5.0  # the dip test's threshold (results/README.md, "The Reacher dip on fresh seeds")
 STEP_RULES = [
     "Rules (fixed before any run of the arm, and rule 3's pick from the pilot before its first run at seeds "
