@@ -5,8 +5,10 @@ autograd. `--lambda-hjb 0` is plain PPO. Equation numbers are the paper's. Delet
 working PPO. Top to bottom: the math, the networks, `train` (Algorithm 1) and its steps; then plumbing (no learning)."""
 import argparse
 import contextlib
+import copy
 import csv
 import errno
+import fcntl
 import importlib.metadata
 import importlib.util
 import io
@@ -16,6 +18,7 @@ import os
 import random
 import shlex
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -45,10 +48,8 @@ def gaussian_logprob(actions, mean, log_std):
     z = (actions - mean) * torch.exp(-log_std.unsqueeze(-2))
     return (-0.5 * z.pow(2) - log_std.unsqueeze(-2) - 0.5 * math.log(2 * math.pi)).sum(-1)
 
-
 def gaussian_entropy(log_std):
     return (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum(-1)
-
 
 def compute_gae(rewards, values, next_values, terminations, truncations, gamma, gae_lambda):
     """GAE on [T, N] tensors (Algorithm 1, line 4). A truncated step bootstraps from V of its real final obs, and no
@@ -64,7 +65,6 @@ def compute_gae(rewards, values, next_values, terminations, truncations, gamma, 
     advantages = torch.from_numpy(adv)
     return advantages, advantages + values  # returns: the lambda-return target of MSE_u
 
-
 def hjb_residual(value, x, next_obs, rewards, gamma, dt, create_graph=True):  # HJBPPO
     # Eq. (6) inside the square, in both forms, from V(x) and one exact grad_x V (x: the leaf V came from).  # HJBPPO
     # Both are -rho V + r + grad_x V . f with f = (x' - x) / dt: the paper form reads rho = -ln(gamma) and  # HJBPPO
@@ -77,13 +77,11 @@ def hjb_residual(value, x, next_obs, rewards, gamma, dt, create_graph=True):  # 
     source = value * math.log(gamma) + rewards  # HJBPPO
     return {"paper": source + transport, "consistent": source / dt + transport}  # HJBPPO
 
-
 def clipped_surrogate_loss(new_logprob, old_logprob, advantages, clip_coef):
     """Negated PPO-Clipped objective L(theta) of Algorithm 1, line 6."""
     ratio = torch.exp(new_logprob - old_logprob)
     clipped = torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
     return -torch.min(ratio * advantages, clipped * advantages).mean(-1)
-
 
 def clip_gradients(params, max_norm, mode):
     """Scales the gradients of params = [actor's, critic's] (each [P], or [K, P] for K seeds) as clip_grad_norm_ does,
@@ -96,7 +94,6 @@ def clip_gradients(params, max_norm, mode):
         p.grad.mul_(scale.unsqueeze(-1))
     names = ("grad_norm_actor", "grad_norm_critic", "clip_scale_actor", "clip_scale_critic")
     return dict(zip(names, (*norms, *scales)))
-
 
 def minibatch_loss(agent, mb, args):
     """Algorithm 1, lines 5-9 on a minibatch: L_clip + vf_coef MSE_u + lambda_HJB MSE_f - ent_coef H; its parts too."""
@@ -130,11 +127,9 @@ def layer_init(layer, gain=math.sqrt(2)):
     nn.init.zeros_(layer.bias)
     return layer
 
-
 def mlp(n_in, n_out, head_gain):
     return nn.Sequential(layer_init(nn.Linear(n_in, 64)), nn.Tanh(), layer_init(nn.Linear(64, 64)), nn.Tanh(),
                          layer_init(nn.Linear(64, n_out), head_gain))
-
 
 class Agent(nn.Module):
     """Gaussian actor, tanh critic (C-infinity, Theorem 1), both fed the raw x: --norm-obs is their first (frozen per
@@ -202,7 +197,6 @@ def train(args):
                 checkpoint(run, args, obs)
         return close_run(run, args, agent, obs)
 
-
 def collect_rollout(envs, agent, obs, eps):
     """Algorithm 1, line 3: T steps of a_t = mu(x_t) + sigma eps_t, eps [T, N, A]. Returns the rollout (numpy
     [T, N, ...], next_obs the real x_{t+1}), the next obs, and each ended episode's (step, return, length)."""
@@ -221,7 +215,6 @@ def collect_rollout(envs, agent, obs, eps):
         episodes += [((t + 1) * N, episodic_return, length) for episodic_return, length in ended]
     return ro, obs, episodes
 
-
 def compute_advantages(agent, ro, args):
     """Algorithm 1, line 4: V(x_t), V(x_{t+1}), old log-probabilities and GAE; the flat batch [T * N, ...] to sample."""
     T, N = ro["rewards"].shape
@@ -237,7 +230,6 @@ def compute_advantages(agent, ro, args):
                                                             ("values", values))}
     batch["rewards"], batch["next_obs"] = rewards.to(args.device).reshape(-1), flat["next_obs"]  # HJBPPO: eq. (6)
     return {"obs": flat["obs"], "actions": flat["actions"], "logprobs": logprobs, **batch}
-
 
 def update_networks(agent, optimizer, batch, perms, args):
     """Algorithm 1, lines 5-9: minibatch Adam steps on minibatch_loss per epoch's permutation, as SB3; mean losses."""
@@ -260,10 +252,9 @@ def update_networks(agent, optimizer, batch, perms, args):
             agent.obs_mean, agent.obs_var, agent.obs_count, batch["obs"])
     return {k: v.item() for k, v in mean_losses(losses).items()}, new_logprobs
 
-
 def mean_losses(losses):
-    """{name: mean over the minibatches} of the loss parts. A float32 column mean depends on how many columns are
-    stacked with it; stacks of 2 or 3, as here, reproduce the committed study's logs bit for bit."""
+    """{name: mean over the minibatches} of the loss parts. A float32 mean of stacked columns can depend on the stack's
+    width, so the groups are fixed: PPO's columns are the same means whether or not the HJB group is logged."""
     means, groups = {}, [("mse_u", "policy_loss"), ("grad_norm_actor", "grad_norm_critic")]
     groups.append(("clip_scale_actor", "clip_scale_critic"))
     groups.append(("mse_f", "mse_f_paper", "mse_f_consistent"))  # HJBPPO
@@ -271,7 +262,6 @@ def mean_losses(losses):
         stacked = torch.stack([torch.stack([m[k] for k in keys], -1) for m in losses])  # [minibatches, ..., keys]
         means.update(zip(keys, stacked.mean(0).unbind(-1)))
     return means
-
 
 def update_running_moments(mean, var, count, batch):  # --norm-obs: merge a batch in (Chan et al.'s formula)
     b, n = batch.double(), batch.shape[0]
@@ -287,8 +277,9 @@ def fail(message, code=2, program=f"{PROGRAM}.py"):  # one line that says what t
 
 def parse_args(argv=None):
     """The flags given (parsed once) over the defaults, or with --resume over the run's saved arguments."""
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], argument_default=argparse.SUPPRESS,
-                                allow_abbrev=False)  # a flag not given is absent
+    p = argparse.ArgumentParser(description="PPO-Clipped with SB3's defaults, one file (CleanRL's layout)",
+                                argument_default=argparse.SUPPRESS, allow_abbrev=False)  # a flag not given is absent
+    p.description = __doc__.split("\n")[0]  # HJBPPO
     p.error = lambda message: fail(f"{message} (python {PROGRAM}.py --help lists the flags)")
     defaults = {}
 
@@ -317,10 +308,14 @@ def parse_args(argv=None):
       "lines 7 and 9)", choices=("joint", "apart"))
     a("--norm-adv", True, "SB3 default: per-minibatch", action=argparse.BooleanOptionalAction)
     a("--norm-obs", False, "running observation normalisation inside the networks", action="store_true")
-    a("--torch-threads", 1, "torch's CPU threads (this project: small MLPs run fastest on one)", type=integer)
-    a("--device", "cpu", "torch device of the networks, e.g. cuda (this project: the envs run on the CPU)")
+    a("--torch-threads", 1, "torch's CPU threads (small MLPs run fastest on one)", type=integer)
+    a("--device", "cpu", "torch device of the networks, e.g. cuda (the envs run on the CPU)")
     a("--run-dir", "runs", "parent folder of the run directories (CleanRL's layout)")
-    a("--run-name", None, f"run directory in --run-dir; None: <env>__{PROGRAM}__<seed>__<unix time>")
+    a("--exp-name", PROGRAM, "the experiment's name, in the default --run-name")
+    a("--run-name", None, "run directory in --run-dir; None: <env>__<exp-name>__<seed>__<unix time>")
+    a("--track", False, "mirror the TensorBoard logs to Weights & Biases (pip install wandb)", action="store_true")
+    a("--wandb-project-name", PROGRAM, "W&B project of --track")
+    a("--wandb-entity", None, "W&B entity (user or team) of --track; None: W&B's default")
     a("--save-model", True, "write model.pt at the end", action=argparse.BooleanOptionalAction)
     a("--capture-video", False, "record the evaluation episodes to <run>/videos/ as MP4", action="store_true")
     a("--eval-episodes", 10, "deterministic episodes u(x) = mu(x) at the end / with --eval", type=integer)
@@ -345,8 +340,7 @@ def parse_args(argv=None):
     return check_args(args) if args.eval else check_machine(check_args(args))
 
 def integer(text):  # argparse type: 1000000, 1_000_000 and 1e6 alike (exact below 2**53); 1.5 is refused
-    value = float(text)  # not a number at all: argparse reports the ValueError
-    if not value.is_integer():
+    if not (value := float(text)).is_integer():  # not a number at all: argparse reports the ValueError
         raise argparse.ArgumentTypeError(f"{text} is not a whole number")
     return int(value)
 
@@ -381,6 +375,8 @@ def check_machine(args):  # what the machine must offer (device, renderer), chec
         torch.zeros(1, device=args.device)
     except Exception as e:  # an unknown device string, or a torch built without that backend
         fail(f"--device {args.device} is not usable here ({str(e).splitlines()[0]}); use --device cpu")
+    if args.track and not importlib.util.find_spec("wandb"):
+        fail("--track needs wandb, which is not installed: pip install -r requirements-extras.txt, or drop --track")
     if args.capture_video:  # the renderer, tried now rather than once training has ended
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless MuJoCo; read when mujoco is first imported
         try:
@@ -393,16 +389,12 @@ def check_machine(args):  # what the machine must offer (device, renderer), chec
     return args
 
 def quiet_libraries():  # notes that are not the user's: Gymnasium's on v4, RecordVideo's and MuJoCo's
-    def mujoco_warning(message):  # reported in one line, the v4 models' deprecated attributes
-        if "deprecated" not in message:
-            print(message, file=sys.stderr)
-    def thread_error(hook_args):  # TensorBoard's writer thread on a full disk: its next write raises it in train
-        if type(hook_args.thread).__name__ != "_AsyncWriterThread":
-            threading.__excepthook__(hook_args)
     warnings.filterwarnings("ignore", r".*(is out of date|Unable to save last video|Overwriting existing videos)")
-    threading.excepthook = thread_error
-    if importlib.util.find_spec("mujoco"):
-        __import__("mujoco").set_mju_user_warning(mujoco_warning)
+    threading.excepthook = lambda hook_args: type(hook_args.thread).__name__ == "_AsyncWriterThread" or \
+        threading.__excepthook__(hook_args)  # TensorBoard's writer on a full disk: its next write raises it in train
+    if importlib.util.find_spec("mujoco"):  # MuJoCo's warnings in one line each, less the v4 models' deprecations
+        __import__("mujoco").set_mju_user_warning(lambda message: "deprecated" in message or print(message,
+                                                                                                   file=sys.stderr))
 
 def make_env(env_id, **kwargs):
     quiet_libraries()
@@ -442,33 +434,61 @@ def step_envs(envs, actions):
     return obs, next_obs, rewards, terminated, truncated, episodes
 
 def envs_state(envs, obs):
-    """All the envs' next steps depend on, for an exact resume: each MuJoCo env's mjData arrays (including what some
-    tasks read before they step), time, RNG and time-limit count; the episodes so far; the obs to act on next."""
-    states = []
+    """What the envs' next steps depend on, for an exact resume: per layer (wrappers, then the unwrapped env), each
+    attribute that is data (numbers, arrays, their tuples, lists, dicts), a generator or MuJoCo's mjData, by name;
+    spaces, spec, MuJoCo's model and renderer are configuration; anything else (a Box2D world) is "unsaved"."""
+    states, unsaved = [], []
     for env in envs["envs"]:
-        data = getattr(env.unwrapped, "data", None)
-        states.append({"mjdata": None if data is None else {
-            k: v.tobytes() for k in dir(data) if isinstance(v := getattr(data, k), np.ndarray) and v.size},
-            "time": getattr(data, "time", None), "rng": env.unwrapped.np_random.bit_generator.state,
-            "elapsed_steps": env.get_wrapper_attr("_elapsed_steps")})  # TimeLimit's count
-    return {"obs": torch.from_numpy(obs.copy()), "returns": torch.from_numpy(envs["returns"].copy()),
-            "lengths": torch.from_numpy(envs["lengths"].copy()), "envs": states}
+        states.append(layers := [])
+        for layer in env_layers(env):
+            layers.append(saved := {})
+            for k, v in vars(layer).items():
+                if isinstance(v, (gym.Env, gym.Space)) or type(v).__name__ in ("EnvSpec", "MjModel", "MujocoRenderer"):
+                    continue
+                if type(v).__name__ == "MjData":
+                    v = {a: x for a in dir(v) if isinstance(x := getattr(v, a), np.ndarray)} | {"time": v.time}
+                try:
+                    saved[k] = copy_data(v.bit_generator.state if isinstance(v, np.random.Generator) else v)
+                except TypeError:
+                    unsaved.append(f"{type(layer).__name__}.{k}")
+    return {"obs": obs.copy(), "returns": envs["returns"].copy(), "lengths": envs["lengths"].copy(), "envs": states,
+            "unsaved": sorted(set(unsaved))}
 
 def restore_envs(envs, state, seed):  # envs_state's inverse; returns the obs to act on next
-    obs = state["obs"].numpy().copy()
-    envs["returns"][:], envs["lengths"][:] = state["returns"].numpy(), state["lengths"].numpy()
-    for i, (env, saved) in enumerate(zip(envs["envs"], state["envs"], strict=True)):
-        if saved["mjdata"] is None:  # not MuJoCo: a fresh episode, seeded by the step
-            obs[i], envs["returns"][i], envs["lengths"][i] = env.reset(seed=seed + i)[0], 0.0, 0
-            continue
+    envs["exact"] = not state["unsaved"]
+    if state["unsaved"]:  # fresh episodes, seeded by the step
+        print(f"resume: {', '.join(state['unsaved'])} cannot be saved, so the episodes start afresh (not exact)")
+        return reset_envs(envs, seed)
+    envs["returns"][:], envs["lengths"][:] = state["returns"], state["lengths"]
+    for env, layers in zip(envs["envs"], state["envs"], strict=True):
         env.reset()  # Gymnasium's order check; all that it changes is then overwritten
-        for k, v in saved["mjdata"].items():  # the arrays of another size (contacts, constraints) are redone each step
-            if (array := getattr(env.unwrapped.data, k)).nbytes == len(v):
-                array[...] = np.frombuffer(v, array.dtype).reshape(array.shape)
-        env.unwrapped.data.time = saved["time"]
-        env.unwrapped.np_random.bit_generator.state = saved["rng"]
-        env.set_wrapper_attr("_elapsed_steps", saved["elapsed_steps"])
-    return obs
+        for layer, saved in zip(env_layers(env), layers, strict=True):
+            for k, v in saved.items():
+                if type(now := getattr(layer, k)).__name__ == "MjData":
+                    now.time = v.pop("time")
+                    for a, x in v.items():  # those of another size (contacts, constraints) are redone each step
+                        if (array := getattr(now, a)).shape == x.shape:
+                            array[...] = x
+                elif isinstance(now, np.random.Generator):
+                    now.bit_generator.state = v
+                else:
+                    setattr(layer, k, v)
+    return state["obs"].copy()
+
+def env_layers(env):  # the wrappers, outermost first, then the unwrapped env
+    return [env, *env_layers(env.env)] if hasattr(env, "env") else [env]
+
+def copy_data(v):  # a copy of v where it is data, which a checkpoint holds (below); a TypeError for anything else
+    if isinstance(v, (np.ndarray, np.generic)) and not v.dtype.hasobject or v is None or type(v) in (
+            bool, int, float, str, bytes):
+        return copy.copy(v)
+    if type(v) in (tuple, list) or type(v) is dict and all(type(k) is str for k in v):
+        return {k: copy_data(x) for k, x in v.items()} if type(v) is dict else type(v)(map(copy_data, v))
+    raise TypeError(type(v).__name__)
+
+# NumPy's arrays and scalars, as torch.load(weights_only=True) reads them back from a checkpoint (the envs' state)
+torch.serialization.add_safe_globals([np.ndarray, np.dtype, np._core.multiarray._reconstruct, bytes,
+                                      np._core.multiarray.scalar, *(getattr(np.dtypes, n) for n in np.dtypes.__all__)])
 
 def make_optimizer(agent, args):  # speed trick for Adam([actor at alpha_1, critic at alpha_2], eps=1e-5)
     groups = []
@@ -498,8 +518,9 @@ def open_run(args, envs, agent, optimizer):  # directory, logs, counters, signal
     run = {"update": 0, "global_step": 0, "num_updates": args.total_timesteps // (args.num_steps * args.num_envs),
            "recent_returns": deque(maxlen=50), "envs": envs, "agent": agent, "optimizer": optimizer,
            "stop": threading.Event()}
-    ckpt = load_file(args.resume, need="checkpoint") if args.resume else {}
-    if args.resume:  # all that checkpoint() saved
+    if args.resume:  # all that checkpoint() saved, once no other process trains the run
+        run["lock"] = lock_run_dir(args.resume)
+        ckpt = load_file(args.resume, need="checkpoint")
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])
         run.update({k: ckpt[k] for k in ("update", "global_step")}, dir=args.resume)
@@ -510,14 +531,15 @@ def open_run(args, envs, agent, optimizer):  # directory, logs, counters, signal
         run["obs"] = restore_envs(envs, ckpt["envs"], args.seed + run["global_step"])
         rng = ckpt["rng"]
         random.setstate(rng["python"])
-        np.random.set_state((rng["numpy"][0], np.array(rng["numpy"][1], dtype=np.uint32), *rng["numpy"][2:]))
+        np.random.set_state(rng["numpy"])
         torch.set_rng_state(rng["torch"])
         if "device" in rng:
             torch.cuda.set_rng_state(rng["device"], agent.obs_mean.device)
         print(f"resuming {run['dir']} at update {run['update']}, step {run['global_step']}")
     else:  # a new directory, never an existing run's
-        name = args.run_name or f"{args.env_id}__{PROGRAM}__{args.seed}__{int(time.time())}"
+        name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
         run["dir"] = make_run_dir(os.path.join(args.run_dir, name), "--run-dir")
+        run["lock"] = lock_run_dir(run["dir"])
         run["obs"] = reset_envs(envs, args.seed)
     with write_errors_in_one_line(run):  # config.json and the logs' first writes
         open_logs(run, args, f"{PROGRAM}.py", resumed=bool(args.resume))
@@ -540,13 +562,32 @@ def make_run_dir(path, flag, program=f"{PROGRAM}.py"):
         fail(f"{flag} {path} cannot be created ({e.strerror}); pick another", program=program)
     return path
 
-def open_logs(run, args, engine, resumed):  # config.json, TensorBoard and the CSVs
+def lock_run_dir(path, name="run.lock", program=f"{PROGRAM}.py"):  # one trainer per run directory: a POSIX lock,
+    lock = open(os.path.join(path, name), "a+")  # the process's own, freed when it ends, however (no stale lock)
+    try:
+        fcntl.lockf(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except (BlockingIOError, PermissionError):
+        fail(f"{path} is being trained by {open(lock.name).read() or 'another process'}; let it finish or stop it "
+             "first", program=program)
+    with contextlib.suppress(OSError):  # the holder, for that message; the lock works without it
+        lock.truncate(0), lock.write(f"pid {os.getpid()} on host {os.uname().nodename}"), lock.flush()
+    return lock
+
+def open_logs(run, args, engine, resumed):  # config.json (with a record of every resume), TensorBoard and the CSVs
+    old = json.load(open(os.path.join(run["dir"], "config.json"))) if resumed else {}
     if resumed:
         trim_logs(run["dir"], run["update"], run["global_step"])
     config = {"args": vars(args), "engine": engine, "env_version": args.env_id[-2:]}  # a resume may extend the run
     config.update(dt=args.dt, lambda_hjb=args.lambda_hjb)  # HJBPPO
-    config["versions"] = {"python": sys.version.split()[0], "cpu": torch.backends.cpu.get_cpu_capability(), **{
-        n: importlib.metadata.version(n) for n in ("torch", "gymnasium", "mujoco", "numpy")}}  # cpu: float32 kernels
+    config["versions"] = {"python": sys.version.split()[0], "cpu": torch.backends.cpu.get_cpu_capability(),
+                          "commit": git_commit(), **{n: importlib.metadata.version(n) for n in (
+                              "torch", "gymnasium", "mujoco", "numpy")}}  # cpu: float32 kernels
+    config["resumes"] = old.get("resumes", []) + [resume_record(run, engine, run["envs"].get("exact"))] * resumed
+    if args.track:  # before TensorBoard's writer, which W&B then mirrors; a resume continues the same W&B run
+        config["wandb_id"] = old.get("wandb_id") or os.urandom(4).hex()
+        __import__("wandb").init(project=args.wandb_project_name, entity=args.wandb_entity, id=config["wandb_id"],
+                                 resume="allow", name=os.path.basename(run["dir"]), config=vars(args),
+                                 sync_tensorboard=True)
     save_file(os.path.join(run["dir"], "config.json"), json.dumps(config, indent=2).encode())
     from torch.utils.tensorboard import SummaryWriter  # late: slow to import; purge_step hides redone steps
     run["writer"] = SummaryWriter(run["dir"], purge_step=run["global_step"] + 1 if resumed else None)
@@ -558,6 +599,15 @@ def open_logs(run, args, engine, resumed):  # config.json, TensorBoard and the C
             run[name].writerow(header)
     run["start_time"], run["start_step"] = time.time(), run["global_step"]
 
+def resume_record(run, engine, exact):  # where a resume continued, with what program, and whether exactly
+    return {"update": run["update"], "global_step": run["global_step"], "engine": engine, "commit": git_commit(),
+            "env_state": "exact" if exact else "fresh episodes", "time": time.strftime("%FT%T%z")}
+
+def git_commit():  # the program's version where it runs from a git checkout; None elsewhere
+    with contextlib.suppress(OSError, subprocess.SubprocessError):
+        return subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=40"], capture_output=True,
+                              cwd=os.path.dirname(os.path.abspath(__file__)), text=True).stdout.strip() or None
+
 def trim_logs(run_dir, update, global_step):  # on resume: rows past the checkpoint, or cut short by a full disk, go
     for name, column, last in (("progress", "update", update), ("episodes", "global_step", global_step)):
         with open(path := os.path.join(run_dir, name + ".csv"), newline="") as f:
@@ -567,16 +617,13 @@ def trim_logs(run_dir, update, global_step):  # on resume: rows past the checkpo
         save_file(path, text.getvalue().encode())
 
 def checkpoint(run, args, obs):  # at an update's end: all that the next update depends on
-    name, keys, pos, has_gauss, gauss = np.random.get_state()  # as plain lists: torch.load(weights_only=True)
-    rng = {"python": random.getstate(), "numpy": [name, keys.tolist(), pos, has_gauss, gauss],
-           "torch": torch.get_rng_state()}  # every generator a run draws from, the device's too
-    if (device := run["agent"].obs_mean.device).type == "cuda":
+    rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if (device := run["agent"].obs_mean.device).type == "cuda":  # every generator a run draws from, the device's too
         rng["device"] = torch.cuda.get_rng_state(device)
     save_file(os.path.join(run["dir"], "checkpoint.pt"), {
         "format": FORMAT, "columns": list(PROGRESS_COLUMNS), "args": vars(args), "agent": run["agent"].state_dict(),
-        "optimizer": run["optimizer"].state_dict(),
-        "update": run["update"], "global_step": run["global_step"], "recent_returns": list(run["recent_returns"]),
-        "rng": rng, "envs": envs_state(run["envs"], obs)})
+        "optimizer": run["optimizer"].state_dict(), "update": run["update"], "global_step": run["global_step"],
+        "recent_returns": list(run["recent_returns"]), "rng": rng, "envs": envs_state(run["envs"], obs)})
 
 def save_file(path, data):  # via a .tmp and a rename: a failed write leaves the old file, no .tmp
     if not isinstance(data, bytes):  # serialised in memory: torch's own short write is no OSError
@@ -587,7 +634,7 @@ def save_file(path, data):  # via a .tmp and a rename: a failed write leaves the
             f.write(data)
         os.replace(path + ".tmp", path)
     except OSError as e:
-        if os.path.exists(path + ".tmp"):
+        with contextlib.suppress(FileNotFoundError):
             os.remove(path + ".tmp")
         raise OSError(e.errno, e.strerror, path) from None  # f.write's error does not name the file
 
@@ -610,11 +657,9 @@ def log_update(run, args, batch, episodes, losses, new_logprobs, entropy, learni
            "explained_variance": float("nan") if var_y == 0 else
            1 - (batch["returns"] - batch["values"]).var().item() / var_y, "learning_rate": learning_rate}
     run["progress"].writerow([row[k] for k in PROGRESS_COLUMNS])
-    run["progress_file"].flush()
-    run["episodes_file"].flush()
-    scalars = {"charts/SPS": sps, "charts/learning_rate": learning_rate, **{
-        "losses/" + k: row[k] for k in PROGRESS_COLUMNS[6:] if k != "learning_rate"}}  # mse_u to clip_scale_critic
-    for tag, value in scalars.items():
+    run["progress_file"].flush(), run["episodes_file"].flush()
+    for tag, value in {"charts/SPS": sps, "charts/learning_rate": learning_rate, **{"losses/" + k: row[k] for k in
+                       PROGRESS_COLUMNS[6:] if k != "learning_rate"}}.items():  # mse_u to clip_scale_critic
         run["writer"].add_scalar(tag, value, run["global_step"])
     total = run["num_updates"] * len(batch["obs"])
     print(f"update {run['update']}/{run['num_updates']} | step {run['global_step']}/{total} | {sps:.0f} SPS | "
@@ -670,15 +715,15 @@ def load_file(path, need):  # a checkpoint (need="checkpoint"), or a model or ch
     except Exception as e:  # any way a file can fail to load (missing, truncated, not a torch file) is one error
         fail(f"cannot read {file} ({type(e).__name__}); pass a run directory or its checkpoint.pt / model.pt")
     ours = isinstance(data, dict) and data.get("format") == FORMAT  # and a checkpoint of this program and version:
-    if not ours or need == "checkpoint" and ("optimizer" not in data or data.get("columns") != list(PROGRESS_COLUMNS)):
+    if not ours or need == "checkpoint" and ("optimizer" not in data or data.get("columns") != list(PROGRESS_COLUMNS)
+                                             or "unsaved" not in data["envs"]):
         fail(f"{file} is not a {need} of this program and version; pass a run directory it wrote, or its {need}.pt")
     return {**data, "file": file}
 
 def evaluate(agent, env_id, episodes, seed, video_dir=None):  # returns of u(x) = mu(x), videos to video_dir
     env = make_env(env_id, **({"render_mode": "rgb_array"} if video_dir else {}))
-    if video_dir:
-        env = gym.wrappers.RecordVideo(env, video_dir, lambda _: True, name_prefix=f"eval-seed{seed}",
-                                       disable_logger=True)
+    env = gym.wrappers.RecordVideo(env, video_dir, lambda _: True, name_prefix=f"eval-seed{seed}",
+                                   disable_logger=True) if video_dir else env
     low, high, returns, device = env.action_space.low, env.action_space.high, [], agent.obs_mean.device
     with torch.no_grad():
         for i in range(episodes):
@@ -712,8 +757,4 @@ def write_eval(run_dir, returns, seed):
     return result
 
 if __name__ == "__main__":
-    cli_args = parse_args()
-    if cli_args.eval:
-        evaluate_saved(cli_args)
-    else:
-        train(cli_args)
+    (evaluate_saved if (cli_args := parse_args()).eval else train)(cli_args)

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
+from gymnasium.envs.classic_control.pendulum import PendulumEnv
 import numpy as np
 import pytest
 import torch
@@ -613,7 +614,7 @@ def test_short_real_run_writes_everything(tmp_path, env_id, lam):
     run_dir = hjbppo.train(run_args(tmp_path, "--env-id", env_id, "--lambda-hjb", lam, "--total-timesteps", "256"))
     wall = time.time() - started
     assert sorted(f for f in os.listdir(run_dir) if not f.startswith("events")) == [
-        "checkpoint.pt", "config.json", "episodes.csv", "eval.json", "model.pt", "progress.csv"]
+        "checkpoint.pt", "config.json", "episodes.csv", "eval.json", "model.pt", "progress.csv", "run.lock"]
     rows = read_csv(os.path.join(run_dir, "progress.csv"))
     assert [int(r["global_step"]) for r in rows] == [128, 256]
     for r in rows:
@@ -691,6 +692,9 @@ def test_deleting_the_hjbppo_lines_leaves_the_ppo_that_lambda_zero_runs(tmp_path
     assert {"hjb_residual", "lambda_hjb", "dt", "mse_f", "losses/hjb_loss"} - {"losses/hjb_loss"} <= set(
         hjb_words("".join(lines)))  # the same search finds them in hjbppo.py
     (tmp_path / "ppo.py").write_text(ppo)
+    helped = subprocess.run([sys.executable, str(tmp_path / "ppo.py"), "--help"], capture_output=True, text=True)
+    assert helped.returncode == 0 and "PPO-Clipped" in helped.stdout and not re.search(r"hjb|mse_f", helped.stdout,
+                                                                                        re.IGNORECASE)
     argv = ["--env-id", "Reacher-v4", "--total-timesteps", "3072", "--num-steps", "1024", "--eval-episodes", "2",
             "--run-dir", str(tmp_path)]
     for script, name, extra in (("ppo.py", "stripped", []), (os.path.join(HERE, "hjbppo.py"), "ref",
@@ -778,7 +782,39 @@ def test_bad_machine_one_line_error_exit_2_nothing_written(tmp_path, capsys, mon
                            str(tmp_path / "runs")], capture_output=True, text=True, check=False,
                           env={**os.environ, "MUJOCO_GL": "no-such-backend"})
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "MUJOCO_GL=egl" in proc.stderr, proc.stderr
+    find_spec = importlib.util.find_spec  # a machine without wandb: --track says so before anything is written
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else find_spec(name, *a))
+    with pytest.raises(SystemExit) as exc:
+        hjbppo.parse_args(["--track", "--run-dir", str(tmp_path / "runs")])
+    assert exc.value.code == 2 and capsys.readouterr().err == (
+        "hjbppo.py: error: --track needs wandb, which is not installed: pip install -r requirements-extras.txt, or "
+        "drop --track\n")
     assert sorted(os.listdir(tmp_path)) == ["a_file"]
+
+
+def test_track_mirrors_the_logs_to_an_offline_wandb_run_that_a_resume_continues(tmp_path):
+    """CleanRL's --track, with no network (WANDB_MODE=offline): W&B's run holds the run's arguments and the TensorBoard
+    scalars (each update's mse_u, as progress.csv has it, in float32), and a resume continues the same W&B run id."""
+    argv = [sys.executable, os.path.join(HERE, "hjbppo.py"), "--env-id", "Pendulum-v1", "--lambda-hjb", "1",
+            "--num-steps", "64", "--minibatch-size", "64", "--update-epochs", "1", "--eval-episodes", "1"]
+    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
+    first = subprocess.run([*argv, "--total-timesteps", "128", "--track", "--exp-name", "tracked", "--run-dir", "runs"],
+                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    (run,) = (tmp_path / "runs").iterdir()
+    assert re.fullmatch(r"Pendulum-v1__tracked__1__\d+", run.name)
+    again = subprocess.run([*argv[:2], "--resume", str(run), "--total-timesteps", "256"], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "resuming" in again.stdout, again.stderr
+    wandb_id = json.loads(open_text(run, "config.json"))["wandb_id"]
+    offline = sorted((tmp_path / "wandb").glob("offline-run-*"))
+    assert [d.name.rsplit("-", 1)[1] for d in offline] == [wandb_id, wandb_id]
+    logged = [b"".join(f.read_bytes() for f in d.glob("*.wandb")) for d in offline]
+    assert all(b"losses/mse_u" in data and b"lambda_hjb" in data for data in logged)
+    for row in read_csv(run / "progress.csv"):  # updates 1-2 in the first W&B session, 3-4 in the resumed one
+        assert str(np.float32(row["mse_u"])).encode() in logged[int(row["update"]) > 2], row  # float32, as TensorBoard
+
+
 
 
 def test_bad_input_from_the_command_line_has_no_traceback(tmp_path):
@@ -835,7 +871,7 @@ def test_checkpoint_and_model_hold_the_trained_state(tmp_path, monkeypatch):
     assert len(states) == 2 and all(s["step"].item() == 12 for s in states)  # 2 epochs x 2 minibatches x 3 updates
     for saved, state in zip(states, live["optimizer"]["state"].values()):
         assert all(torch.equal(saved[k], state[k]) for k in ("exp_avg", "exp_avg_sq")) and saved["exp_avg"].abs().sum()
-    assert torch.equal(ckpt["rng"]["torch"], live["torch"]) and ckpt["rng"]["numpy"][1] == live["numpy"].tolist()
+    assert torch.equal(ckpt["rng"]["torch"], live["torch"]) and np.array_equal(ckpt["rng"]["numpy"][1], live["numpy"])
 
 
 def start_cli(*argv):
@@ -1099,6 +1135,97 @@ def test_a_killed_or_stopped_run_resumes_to_the_run_left_alone(tmp_path, script,
     for alone, stopped in zip(runs["alone"], runs["stopped"], strict=True):
         assert_same_run(alone, stopped)
         assert len(read_csv(alone / "progress.csv")) == 8
+
+
+LQR = "benchmarks.lqr:LinearQuadratic-v0"
+
+
+@pytest.mark.parametrize("script", ["hjbppo.py", "benchmarks/batched.py"])
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", LQR])
+def test_a_killed_classic_control_run_resumes_mid_episode_to_the_run_left_alone(tmp_path, script, env_id):
+    """Envs whose state is Python and NumPy: 200-step episodes, 64-step rollouts, so every checkpoint (each update)
+    falls mid-episode; SIGKILLed and resumed, the run is the run left alone, and its config.json says where it was
+    resumed and that the envs' state was restored exactly."""
+    argv = ["--env-id", env_id, "--lambda-hjb", "1", "--num-steps", "64", "--minibatch-size", "32", "--update-epochs",
+            "2", "--total-timesteps", "640", "--checkpoint-every", "1", "--eval-episodes", "1"]
+    argv += ["--seeds", "1", "2"] if "batched" in script else ["--seed", "3"]
+    runs = kill_and_resume(tmp_path, script, signal.SIGKILL, 3, argv)
+    for alone, stopped in zip(runs["alone"], runs["stopped"], strict=True):
+        assert_same_run(alone, stopped)
+        assert len(read_csv(alone / "progress.csv")) == 10
+        (resume,) = json.loads((stopped / "config.json").read_text())["resumes"]
+        assert resume["env_state"] == "exact" and 2 <= resume["update"] < 10, resume  # killed after 3 rows
+        assert resume["global_step"] == 64 * resume["update"] and resume["engine"] in ("hjbppo.py", {
+            "name": "benchmarks/batched.py", "seeds": [1, 2]})
+        assert "resumes" not in json.loads((alone / "config.json").read_text()) or not json.loads(
+            (alone / "config.json").read_text())["resumes"]
+
+
+class OpaqueStateEnv(PendulumEnv):
+    """Pendulum with a part of its state that is no data (as a Box2D world is): the resume cannot restore it."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.world = contextlib.ExitStack()
+
+
+gym.register("OpaqueState-v0", entry_point=OpaqueStateEnv, max_episode_steps=200)
+
+
+def test_an_env_state_that_cannot_be_saved_is_named_and_its_episodes_start_afresh(tmp_path, capsys):
+    """The checkpoint names the attribute it could not save; the resume says so in one line, resets the envs as a
+    new run at that step would (seed + step), and records "fresh episodes"; Pendulum's own state is all saved."""
+    argv = ["--env-id", "OpaqueState-v0", "--lambda-hjb", "1", "--num-steps", "64", "--minibatch-size", "32",
+            "--update-epochs", "1", "--eval-episodes", "1", "--seed", "5"]
+    run = hjbppo.train(run_args(tmp_path, *argv, "--total-timesteps", "128", "--run-name", "o"))
+    state = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=True)["envs"]
+    assert state["unsaved"] == ["OpaqueStateEnv.world"]
+    assert {"state", "last_u", "_np_random"} <= state["envs"][0][-1].keys()  # the unwrapped env's data, by name
+    assert state["envs"][0][0]["_elapsed_steps"] == 128  # TimeLimit's count: the episode is under way
+    capsys.readouterr()
+    os.remove(os.path.join(run, "eval.json"))
+    envs = hjbppo.make_envs(run_args(tmp_path, *argv))
+    expected = hjbppo.reset_envs(envs, 5 + 128)
+    resumed = hjbppo.make_envs(run_args(tmp_path, *argv))
+    assert np.array_equal(hjbppo.restore_envs(resumed, state, 5 + 128), expected)
+    assert resumed["lengths"][0] == 0 and resumed["exact"] is False
+    notes = [line for line in capsys.readouterr().out.splitlines() if "cannot be saved" in line]
+    assert notes == ["resume: OpaqueStateEnv.world cannot be saved, so the episodes start afresh (not exact)"]
+    hjbppo.train(hjbppo.parse_args(["--resume", run, "--total-timesteps", "192"]))
+    (resume,) = json.loads(open_text(run, "config.json"))["resumes"]
+    assert (resume["update"], resume["env_state"]) == (2, "fresh episodes")
+
+
+def start_run(tmp_path, name, *argv):  # in a parent of its own, for wait_for_rows: tmp_path/name/run
+    return subprocess.Popen([sys.executable, os.path.join(HERE, "hjbppo.py"), *argv, "--run-dir", str(tmp_path / name),
+                             "--run-name", "run"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def test_a_second_trainer_of_a_live_run_is_refused_in_one_line_and_a_sigkill_frees_the_lock(tmp_path):
+    """Two real processes: while a run trains, `--resume` of it exits 2 with one line naming the holder's pid and
+    host and writes nothing; the live run ends as the run left alone. SIGKILLed, a run's lock dies with it."""
+    argv = ["--env-id", "Pendulum-v1", "--lambda-hjb", "1", "--num-steps", "64", "--minibatch-size", "64",
+            "--update-epochs", "1", "--total-timesteps", "25600", "--checkpoint-every", "1", "--eval-episodes", "1"]
+    resume = [sys.executable, os.path.join(HERE, "hjbppo.py"), "--resume"]
+    assert start_run(tmp_path, "alone", *argv).wait(timeout=300) == 0
+    live, run = start_run(tmp_path, "live", *argv), tmp_path / "live" / "run"
+    wait_for_rows(tmp_path / "live", 2)
+    before = (run / "config.json").stat().st_mtime_ns
+    second = subprocess.run([*resume, str(run)], capture_output=True, text=True, timeout=300)
+    assert live.poll() is None, "the live run ended before the second process tried it: make it longer"
+    assert second.returncode == 2 and second.stdout == "" and second.stderr.splitlines() == [
+        f"hjbppo.py: error: {run} is being trained by pid {live.pid} on host {os.uname().nodename}; let it finish "
+        "or stop it first"], second.stderr
+    assert (run / "config.json").stat().st_mtime_ns == before
+    assert live.wait(timeout=300) == 0, live.stderr.read()
+    assert_same_run(tmp_path / "alone" / "run", run)
+    killed = start_run(tmp_path, "killed", *argv)
+    wait_for_rows(tmp_path / "killed", 2)
+    killed.kill()
+    killed.wait()
+    resumed = subprocess.run([*resume, str(tmp_path / "killed" / "run"), "--total-timesteps", "1280"],
+                             capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0 and "resuming" in resumed.stdout, resumed.stderr
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here: --device cuda is tested on a GPU")

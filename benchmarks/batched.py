@@ -39,7 +39,7 @@ from torch import nn
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import hjbppo  # noqa: E402
 
-FORMAT = "hjbppo-batched-2"
+FORMAT = "hjbppo-batched-3"
 # The per-layer gradients are views into each group's [K, P] buffer (as hjbppo.make_optimizer's are into [P]); autograd
 # accumulates into them in place all the same, and says so once per layer
 warnings.filterwarnings("ignore", "grad and param do not obey the gradient layout contract")
@@ -53,7 +53,8 @@ def fail(message, code=2):
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], add_help=False, allow_abbrev=False)
     p.add_argument("--seeds", type=int, nargs="+", required=True, help="one agent per seed, trained together")
-    p.add_argument("--run-dir", required=True, help="the batch directory: DIR/seed<k>/ per seed, DIR/checkpoint.pt")
+    p.add_argument("--run-dir", required=True, help="the batch directory: DIR/seed<k>/ per seed, and the batch's "
+                   "checkpoint DIR/checkpoint_seeds<k1-k2-...>.pt")
     p.add_argument("-h", "--help", action="store_true")
     ours, rest = p.parse_known_args(argv)
     if ours.help:
@@ -63,6 +64,8 @@ def parse_args(argv=None):
         raise SystemExit(0)
     if len(set(ours.seeds)) != len(ours.seeds):
         fail(f"--seeds {' '.join(map(str, ours.seeds))} repeats a seed; list each once")
+    if "--track" in rest:  # W&B's sync_tensorboard mirrors one TensorBoard writer per process; a batch has K
+        fail("--track mirrors one run per process to W&B, and a batch trains K runs in one; use hjbppo.py --track")
     for flag in UNSUPPORTED:
         if any(a == "--" + flag.replace("_", "-") or a.startswith("--" + flag.replace("_", "-") + "=") for a in rest):
             fail(f"--{flag.replace('_', '-')} is hjbppo.py's alone; use --seeds/--run-dir here, or hjbppo.py")
@@ -290,6 +293,9 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
     batch_run = {"update": 0, "global_step": 0, "num_updates": args.total_timesteps // (args.num_steps * args.num_envs),
                  "stop": threading.Event(), "agent": agent, "optimizer": optimizer, "runs": [], "failed": {}}
     ckpt = None
+    if not os.path.isdir(ours.run_dir):
+        hjbppo.make_run_dir(ours.run_dir, "--run-dir", program="batched.py")
+    batch_run["lock"] = hjbppo.lock_run_dir(ours.run_dir, os.path.basename(path)[:-3] + ".lock", "batched.py")
     if os.path.exists(path):
         ckpt = load_checkpoint(path, ours, seed_args)
         agent.load_state_dict(ckpt["agent"])
@@ -300,9 +306,7 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
         batch_run["obs"] = np.stack([hjbppo.restore_envs(e, state, a.seed + ckpt["global_step"])
                                      for e, state, a in zip(envs, ckpt["envs"], seed_args)])
         print(f"resuming {ours.run_dir} at update {ckpt['update']}, step {ckpt['global_step']}")
-    elif not os.path.isdir(ours.run_dir):
-        hjbppo.make_run_dir(ours.run_dir, "--run-dir", program="batched.py")
-    if ckpt is None:
+    else:
         batch_run["obs"] = np.stack([hjbppo.reset_envs(e, a.seed) for e, a in zip(envs, seed_args)])
     for k, (a, env) in enumerate(zip(seed_args, envs)):
         run = {"update": batch_run["update"], "global_step": batch_run["global_step"], "dir": seed_dir(ours, a.seed),
@@ -313,7 +317,9 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
             fail(f"{run['dir']} exists but {path} does not; pick another --run-dir or remove it")
         else:
             hjbppo.make_run_dir(run["dir"], "--run-dir", program="batched.py")
+        run["lock"] = hjbppo.lock_run_dir(run["dir"], program="batched.py")  # also against hjbppo.py and other batches
         batch_run["runs"].append(run)
+    for run, a in zip(batch_run["runs"], seed_args):  # every seed's lock held: now the writes
         with write_errors_in_one_line(batch_run, ours):  # config.json and the logs' first writes
             hjbppo.open_logs(run, a, {"name": "benchmarks/batched.py", "seeds": ours.seeds}, resumed=ckpt is not None)
     hjbppo.stop_on_signals(batch_run, "this step")  # the first signal stops after this step, a second at once
@@ -364,8 +370,8 @@ def load_checkpoint(path, ours, seed_args):
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated, or not a torch file
         fail(f"cannot read {path} ({type(e).__name__}); remove it to start the batch over")
-    if isinstance(ckpt, dict) and ckpt.get("format") == "hjbppo-batched-1":
-        fail(f"{path} is an earlier batched.py's checkpoint, without the envs' state that an exact resume needs; "
+    if isinstance(ckpt, dict) and ckpt.get("format") in ("hjbppo-batched-1", "hjbppo-batched-2"):
+        fail(f"{path} is an earlier batched.py's checkpoint, without the envs' state that this one restores; "
              "resume it with the version that wrote it, or remove it to start the batch over")
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         fail(f"{path} is not a batched.py checkpoint; pick another --run-dir")

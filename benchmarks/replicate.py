@@ -24,7 +24,9 @@ Stopping here: the first SIGINT (Ctrl-C), SIGTERM or SIGHUP reaches each running
 run in sessions of their own); they checkpoint and exit, no job starts after it, and the same command continues. A
 second signal stops them at once, from their last checkpoints. Each job's output is appended to
 results/.jobs/<cell>/seeds<k-...>.log. A run is trained by one process at a time: a job locks its runs there, and its
-process inherits the locks, so a run that outlives a killed sweep finishes, and a rerun meanwhile reports it busy.
+process inherits the locks, so a run that outlives a killed sweep finishes, and a rerun meanwhile reports it busy; a
+run whose own lock (run.lock, held by whatever trains it: hjbppo.py, batched.py, sb3_ppo.py) is held outside the
+sweep is reported busy too, neither started again nor counted as failed.
 """
 import argparse
 import concurrent.futures
@@ -181,6 +183,9 @@ def run_one(task, variant, seeds, lam, arm, total_timesteps, results, checkpoint
                                  "rerun once it has ended")
         if all(finished(results, task, variant, s, lam, arm) for s in seeds):  # it ended since the check above
             return "skipped", 0.0, "already finished"
+        holders = [h for s in seeds if (h := trainer(run_dir_of(results, task, variant, s, lam, arm)))]
+        if holders:  # a run trained outside the sweep (a --resume by hand): left to it, not failed
+            return "busy", 0.0, f"{holders[0]}; rerun once it has ended"
         cmd = command(task, variant, seeds, lam, arm, total_timesteps, results, checkpoint_every, engine)
         t0 = time.time()
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
@@ -227,6 +232,19 @@ def claimed(results, task, variant, seeds, lam, arm):
                 locks = None
                 break
         yield locks
+
+
+def trainer(run_dir):
+    """Who trains the run now: the holder named in its lock (hjbppo.lock_run_dir) while a live process holds it."""
+    try:
+        with open(os.path.join(run_dir, "run.lock"), "r+") as f:
+            fcntl.lockf(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # free: nobody trains it (closing the file releases it)
+    except FileNotFoundError:
+        return None
+    except (BlockingIOError, PermissionError):
+        with open(os.path.join(run_dir, "run.lock")) as f:
+            return f"{run_dir} is being trained by {f.read().strip() or 'another process'}"
+    return None
 
 
 def job_path(results, task, variant, seeds, lam, arm, suffix):

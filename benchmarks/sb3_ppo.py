@@ -134,8 +134,10 @@ def main(argv=None):
 
 def train(args, steps, checkpoint, resumed):
     if resumed:
+        lock = hjbppo.lock_run_dir(args.run_dir, program="sb3_ppo.py")  # one trainer per run, as hjbppo.py's
         with open(os.path.join(args.run_dir, "config.json")) as f:
-            saved = json.load(f)["args"]
+            config = json.load(f)
+        saved = config["args"]
         if any(saved[k] != getattr(args, k) for k in ("env_id", "seed", "total_timesteps")):
             hjbppo.fail(f"{args.run_dir} holds a run of other arguments ({saved}); pick another --run-dir",
                         program="sb3_ppo.py")
@@ -143,9 +145,13 @@ def train(args, steps, checkpoint, resumed):
         model = LoggedPPO.load(checkpoint, env=env, device="cpu")
         model.set_random_seed(args.seed + model.num_timesteps)  # fresh episodes: SB3 saved no env state
         hjbppo.trim_logs(args.run_dir, model.update_count, model.num_timesteps)  # rows past the checkpoint go
+        config["resumes"] = config.get("resumes", []) + [hjbppo.resume_record(
+            {"update": model.update_count, "global_step": model.num_timesteps}, "benchmarks/sb3_ppo.py", exact=False)]
+        hjbppo.save_file(os.path.join(args.run_dir, "config.json"), json.dumps(config, indent=2).encode())
         print(f"resuming {args.run_dir} at update {model.update_count}, step {model.num_timesteps}")
     else:
         hjbppo.make_run_dir(args.run_dir, "--run-dir", program="sb3_ppo.py")
+        lock = hjbppo.lock_run_dir(args.run_dir, program="sb3_ppo.py")
         versions = {name: importlib.metadata.version(name) for name in ("stable_baselines3", "torch", "gymnasium",
                                                                        "mujoco", "numpy")}
         versions["cpu"] = torch.backends.cpu.get_cpu_capability()  # as hjbppo.py records it
@@ -172,6 +178,7 @@ def train(args, steps, checkpoint, resumed):
     result = hjbppo.write_eval(args.run_dir, evaluate(model, args.env_id, args.eval_episodes, args.seed), args.seed)
     print(f"{args.env_id} seed {args.seed}: {model.update_count} updates, return(50) "
           f"{np.mean(model.episode_log.recent):.2f}, deterministic eval {result['mean']:.2f} +- {result['std']:.2f}")
+    lock.close()
 
 
 if __name__ == "__main__":

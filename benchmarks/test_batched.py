@@ -43,9 +43,11 @@ def assert_logs_close(ours, theirs, rtol):
 
 @pytest.mark.parametrize("flags,seeds", [(["--lambda-hjb", "1"], ["1", "3"]),
                                          (["--hjb-form", "consistent"], ["4"]),
-                                         (["--lambda-hjb", "1", "--clip-grad", "apart"], ["2", "5"])])
+                                         (["--lambda-hjb", "1", "--clip-grad", "apart"], ["2", "5"]),
+                                         (["--lambda-hjb", "1", "--norm-obs"], ["2", "6"])])
 def test_batch_logs_equal_separate_hjbppo_runs_on_reacher(tmp_path, flags, seeds):
-    """Whole processes, two iterations: Reacher's 50-step episodes keep a 1e-7 rounding difference at ~1e-5."""
+    """Whole processes, two iterations: Reacher's 50-step episodes keep a 1e-7 rounding difference at ~1e-5. With
+    --norm-obs each seed's running moments (in model.pt) are its own run's, from its own observations alone."""
     common = ["--env-id", "Reacher-v4", *flags, "--num-steps", "1024", "--total-timesteps", "2048", "--eval-episodes",
               "2"]
     proc = run(os.path.join(HERE, "batched.py"), "--seeds", *seeds, "--run-dir", str(tmp_path / "batch"), *common)
@@ -63,6 +65,8 @@ def test_batch_logs_equal_separate_hjbppo_runs_on_reacher(tmp_path, flags, seeds
         mine, ref_model = (torch.load(d / "model.pt", weights_only=True)["agent"] for d in (ours, theirs))
         for name, value in ref_model.items():
             assert torch.allclose(mine[name], value, rtol=0, atol=1e-5), name
+        if "--norm-obs" in flags:  # the moments moved, over both rollouts (2048 observations)
+            assert mine["obs_count"] == ref_model["obs_count"] == 2048 and not torch.all(mine["obs_var"] == 1)
         config = json.loads((ours / "config.json").read_text())
         assert config["engine"] == {"name": "benchmarks/batched.py", "seeds": [int(s) for s in seeds]}
         assert config["args"]["seed"] == int(seed) and config["dt"] == pytest.approx(0.02)
