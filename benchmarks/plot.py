@@ -1,18 +1,21 @@
 """The study's figures and table from results/: one command, works on a partial sweep.
 
-    python benchmarks/plot.py [--results results]
+    python benchmarks/plot.py [--results results] [--seed 0] [--summary PATH] [--no-figures]
 
 Writes results/figures/ (reward curves: a grid and one PNG per task; HJB losses in both forms; the Bellman loss;
 final return and area under the curve against lambda: lambda_grid.png and lambda_<task>.png; the clip-apart arm
-beside the study, rewards_clip_apart.png; the fresh SB3 seeds, rewards_sb3_fresh.png) and results/summary.md (the
-table, the per-task verdicts, stability, the across-task verdict, lambda sensitivity, the clip-apart arm, the fresh
-SB3 seeds). Only finished runs (eval.json present) count; missing ones are listed. Statistics use rliable's
-stratified bootstrap (95% CIs, 2000 replications, a fixed random state, so the same results give the same numbers).
+beside the study, rewards_clip_apart.png; the fresh SB3 seeds, rewards_sb3_fresh.png; the verdict per task,
+forest.png) and results/summary.md (the table, the per-task verdicts with each design's detectable effect,
+stability, the across-task verdict, lambda sensitivity, the clip-apart arm with the mechanism and the entropy, the
+fresh SB3 seeds, the Reacher-v4 step test, early dips on every task). Only finished runs (eval.json present) count;
+missing ones are listed. Statistics use rliable's stratified bootstrap (95% CIs, 10,000 resamples, resampling seed
+--seed: the same results and seed give the same numbers; summary.md's verdicts are the same at seeds 0-19).
 """
 import argparse
 import csv
 import json
 import os
+import re
 import sys
 
 import matplotlib
@@ -47,7 +50,7 @@ CLAIMS = {"HalfCheetah-v4": ("significant improvement", "final"), "Ant-v4": ("si
           "Walker2d-v4": ("slight improvement", "final"), "Humanoid-v4": ("equal performance", "final"),
           "InvertedPendulum-v4": ("equal performance", "final")}
 EQUIVALENCE = (0.25, 0.75)  # "equal performance" is supported where the CI of P(X > PPO) lies inside this band
-REPS, CI = 2000, 0.95
+REPS, CI, SEED = 10_000, 0.95, 0  # bootstrap resamples, CI level, the resampling seed (fixed: the same CIs)
 LAST_STEPS = 100_000  # "final return": the mean episodic return over the last 100k training steps
 WINDOW = 50  # the paper's curves and bands: 50 consecutive episodes
 ZOOM_STEPS = 500_000  # the reward grid's insets: the last 500k steps, where the late differences are
@@ -111,14 +114,16 @@ def load_cells(results, cells, planned):
 def scores(run):
     """final: mean return of the episodes that ended in the last 100k steps; auc: mean of the learning curve
     (the 50-episode running return at every update), i.e. the area under it over its length; init: its first point;
-    kl: the median over updates of approx_kl; ev: the mean explained variance of the second half of training."""
+    kl: the median over updates of approx_kl; ev: the mean explained variance of the second half of training;
+    entropy_final, entropy_late: the policy's entropy at the last update and its mean over the second half."""
     ep, progress = run["episodes"], run["progress"]
     last = ep["global_step"] > progress["global_step"][-1] - LAST_STEPS
     late = progress["global_step"] > progress["global_step"][-1] / 2
     return {"final": float(np.mean(ep["episodic_return"][last])), "auc": float(np.nanmean(progress["episodic_return"])),
             "init": float(progress["episodic_return"][0]), "eval": run["eval"], "seed": run["seed"], **stability(run),
             "kl": float(np.nanmedian(progress["approx_kl"])),
-            "ev": float(np.nanmean(progress["explained_variance"][late]))}
+            "ev": float(np.nanmean(progress["explained_variance"][late])),
+            "entropy_final": float(progress["entropy"][-1]), "entropy_late": float(np.mean(progress["entropy"][late]))}
 
 
 def stability(run):
@@ -141,7 +146,7 @@ def drawdown(curve):
 def bootstrap(scores, func):
     """rliable's point estimate and 95% stratified-bootstrap CI. rliable 1.2 resamples with NumPy's global
     generator whatever random_state it is given, so that generator is seeded here: the same data, the same CI."""
-    np.random.seed(0)
+    np.random.seed(SEED)
     point, ci = rly.get_interval_estimates({"x": scores}, func, reps=REPS, confidence_interval_size=CI)
     return point["x"], ci["x"]
 
@@ -162,11 +167,30 @@ def probability_of_improvement(x, y):
     return np.mean(per_task)
 
 
+POWER, Z = 0.8, {0.975: 1.959964, 0.8: 0.841621}  # the normal quantiles of a two-sided 95% test at 80% power
+
+
+def detectable(x, y, reps=2000):
+    """The smallest |P(X > Y) - 0.5| that the comparison's design (its seeds, its ties) detects at 80% power with a
+    two-sided 95% test, in the normal approximation (z_0.975 + z_0.8) * sd0, where sd0 is the standard deviation of
+    P(X > Y) under no effect: over random relabellings of the observed runs (x, y: 1-d, one score per seed)."""
+    pooled, n = np.concatenate([x, y]), len(x)
+    perms = np.random.default_rng(SEED).permuted(np.tile(pooled, (reps, 1)), axis=1)
+    a, b = perms[:, :n, None], perms[:, None, n:]
+    p = ((a > b).sum((1, 2)) + 0.5 * (a == b).sum((1, 2))) / (n * (len(pooled) - n))
+    return (Z[0.975] + Z[POWER]) * float(p.std())
+
+
 MIN_SEEDS = 3  # below this a bootstrap over seeds is degenerate (one seed: a zero-width CI)
 PLANNED_SEEDS = len(study_args([]).seeds)  # the study's seeds; a firm verdict before all of them is interim
 
 
 ANCHOR = ("hjbppo's PPO", "SB3")  # the names in a verdict on P(hjbppo's PPO > SB3's)
+DETECTABLE_NOTE = (
+    "*Detectable effect*: the smallest |P(X > Y) - 0.5| that the comparison detects at 80% power with the rule's "
+    "two-sided 95% test, (z_0.975 + z_0.8) sd0 in the normal approximation, sd0 the standard deviation of P(X > Y) "
+    "over 2000 random relabellings of the comparison's own runs (fixed seed; ties kept). At 10 seeds an arm without "
+    "ties gives 0.37: an inconclusive verdict leaves any P between about 0.13 and 0.87 possible.")
 
 
 def verdict(lo, hi, n, names=None, equivalence=False, planned=None):
@@ -228,6 +252,46 @@ def clip_apart_figure(joint, apart, tasks, ylabel):
                                                                      for clip in ("joint", "apart")])
 
 
+FOREST = {("hjbppo", "joint"): "eq. (6), clip joint", ("hjbppo-consistent", "joint"): "consistent, clip joint",
+          ("hjbppo", "apart"): "eq. (6), clip apart", ("hjbppo-consistent", "apart"): "consistent, clip apart"}
+
+
+def forest_rows(summary):
+    """From summary.md's text, per (task, form, clip): P(X > PPO) [CI] on the task's claim metric, PPO with the same
+    clip: the study's verdict table (joint) and the clip-apart one (apart)."""
+    rows, metric = {}, r"(final|auc)"
+    num = r"([\d.]+) \[([\d.]+), ([\d.]+)\]"
+    for line in summary.splitlines():
+        if m := re.match(rf"\| ([\w-]+) \| [^|]+ \| {metric} \| (hjbppo|hjbppo-consistent) > ppo \| {num} \|", line):
+            rows[m[1], m[3], "joint"] = tuple(map(float, m.groups()[3:]))
+        elif m := re.match(rf"\| ([\w-]+) \| {metric} \| (hjbppo|hjbppo-consistent)-apart > ppo-apart \| {num} \|",
+                           line):
+            rows[m[1], m[3], "apart"] = tuple(map(float, m.groups()[3:]))
+    return rows
+
+
+def forest_figure(summary):
+    """The verdict at a glance: per task, P(HJBPPO > PPO) with its 95% CI on the claim's metric, both forms, the
+    clip joint and apart, as summary.md has them; below 0.5 HJBPPO is behind."""
+    rows = forest_rows(summary)
+    tasks = [t for t in TASKS if any(k[0] == t for k in rows)]
+    fig, ax = plt.subplots(figsize=(7.5, 0.55 * len(tasks) + 1.2))
+    for i, ((form, clip), label) in enumerate(FOREST.items()):
+        pts = [(tasks.index(t), p, lo, hi) for (t, f, c), (p, lo, hi) in rows.items() if (f, c) == (form, clip)]
+        if pts:
+            y, p, lo, hi = (np.array(v) for v in zip(*pts))
+            ax.errorbar(p, y + 0.3 - 0.2 * i, xerr=[p - lo, hi - p], fmt="o" if clip == "joint" else "s", ms=4,
+                        capsize=2, color=STYLE[form]["color"], mfc=STYLE[form]["color"] if clip == "joint" else "white",
+                        label=label)
+    ax.axvline(0.5, color="k", lw=0.8, ls="--")
+    ax.set_yticks(range(len(tasks)), [f"{t} ({CLAIMS[t][1]})" for t in tasks], fontsize=8)
+    ax.invert_yaxis()
+    ax.set(xlim=(-0.02, 1.02), xlabel="P(HJBPPO > PPO), 95% CI (PPO with the same clip; 10 seeds each)")
+    ax.legend(fontsize=7, loc="lower right", ncol=2)
+    fig.tight_layout()
+    return fig
+
+
 def lambda_figure(tasks, study, sweep):
     """Per task a row: final return and area under the curve against lambda (log axis), per form, mean and 95% CI
     over the lambda seeds; Table 2's lambda from the study's runs at the same seeds; PPO's mean and CI as a band."""
@@ -275,10 +339,11 @@ def lambda_points(task, study, sweep, metric):
     return out
 
 
-def table(runs, missing):
+def means_table(s):
+    """Per task and variant, the mean over seeds [95% CI] of the final return, the area under the curve and the
+    deterministic evaluation."""
     lines = ["| task | variant | seeds | final return | area under curve | deterministic eval |",
              "|---|---|---|---|---|---|"]
-    s = {k: [scores(r) for r in v] for k, v in runs.items()}
     for (task, variant), group in sorted(s.items(), key=lambda kv: (TASKS.index(kv[0][0]),
                                                                       VARIANTS.index(kv[0][1]))):
         cells = []
@@ -286,6 +351,12 @@ def table(runs, missing):
             m, ci = bootstrap(np.array([[g[metric]] for g in group]), lambda x: np.array([np.mean(x)]))
             cells.append(f"{m[0]:.1f} [{ci[0][0]:.1f}, {ci[1][0]:.1f}]")
         lines.append(f"| {task} | {variant} | {len(group)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def table(runs, missing):
+    s = {k: [scores(r) for r in v] for k, v in runs.items()}
+    lines = means_table(s)
     out = ["## Results per task and variant", "",
            "Mean over seeds, [95% stratified-bootstrap CI]. final return: episodes ending in the last 100k steps; "
            "area under curve: mean of the 50-episode running return over all updates.", "", *lines, "",
@@ -293,12 +364,15 @@ def table(runs, missing):
            "Rule: a claim is *supported* where the 95% CI of P(variant > baseline) on the claim's metric lies "
            "above 0.5, *contradicted* where it lies below 0.5, otherwise *inconclusive* at that many seeds. For the SB3 "
            "anchor rows the same rule says which PPO scores higher, or that they are indistinguishable. No verdict below "
-           f"{MIN_SEEDS} seeds per arm, and one below the study's {PLANNED_SEEDS} is interim: with 3 seeds per arm, all "
+           f"{MIN_SEEDS} seeds per arm: with 3 seeds per arm, all "
            "three of one arm below all three of the other happens by chance 1 time in 20 where the arms do not differ "
-           "(and again 1 in 20 the other way round), and gives a zero-width CI. For \"equal performance\" the claim is "
+           "(and again 1 in 20 the other way round), and gives a zero-width CI."
+           + (f" A verdict below the study's {PLANNED_SEEDS} seeds is interim." if missing else "")
+           + " For \"equal performance\" the claim is "
            f"*supported* where the CI lies inside [{EQUIVALENCE[0]}, {EQUIVALENCE[1]}], *contradicted* where it "
-           "excludes 0.5 without lying inside it, otherwise inconclusive.", "",
-           "| task | paper's claim | metric | comparison | P(X > Y) [95% CI] | verdict |", "|---|---|---|---|---|---|"]
+           "excludes 0.5 without lying inside it, otherwise inconclusive.", "", DETECTABLE_NOTE, "",
+           "| task | paper's claim | metric | comparison | P(X > Y) [95% CI] | verdict | detectable effect |",
+           "|---|---|---|---|---|---|---|"]
     pairs = [(t, x, "ppo", *CLAIMS[t]) for t in TASKS for x in ("hjbppo", "hjbppo-consistent")]
     pairs += [(t, "ppo", "sb3-ppo", "hjbppo's PPO is SB3's PPO", m) for t in SB3_TASKS for m in ("final", "auc")]
     for task, x, y, claim, metric in pairs:
@@ -307,7 +381,9 @@ def table(runs, missing):
             n = min(len(s[task, x]), len(s[task, y]))
             word = verdict(lo, hi, n, names=ANCHOR if y == "sb3-ppo" else None,
                            equivalence=claim == "equal performance")
-            out.append(f"| {task} | {claim} | {metric} | {x} > {y} | {p:.2f} [{lo:.2f}, {hi:.2f}] | {word} |")
+            mde = detectable(*(np.array([g[metric] for g in s[task, v]]) for v in (x, y)))
+            out.append(f"| {task} | {claim} | {metric} | {x} > {y} | {p:.2f} [{lo:.2f}, {hi:.2f}] | {word} | "
+                       f"{mde:.2f} |")
     out += stability_section(s) + policy_step_section(s) + across_tasks_section(s)
     return out + missing_line("runs", missing)
 
@@ -363,11 +439,13 @@ def across_tasks_section(s):
     """rliable's probability of improvement averaged over the tasks (stratified bootstrap over seeds within tasks),
     and the IQM of normalised scores; both over the tasks that have every variant, at the seeds all of them have."""
     tasks = [t for t in TASKS if all((t, v) in s for v in VARIANTS[:3])]
+    partial = len(tasks) < len(TASKS) or min(len(s[t, v]) for t in tasks for v in VARIANTS[:3]) < PLANNED_SEEDS
     out = ["", "## Across all tasks", "",
            "P(X > PPO) averaged over the tasks: rliable's probability of improvement with X and PPO as [seeds, tasks] "
-           "score matrices, its CI from the bootstrap stratified by task; the verdict rule above, interim until all "
-           f"{len(TASKS)} tasks have all {PLANNED_SEEDS} seeds. Only the seeds every task has count (the lowest "
-           "seed numbers first). This is the test of the abstract's \"improved performance\" (the introduction's \"superior performance\") in general.", "",
+           "score matrices, its CI from the bootstrap stratified by task; the verdict rule above"
+           + (f", interim until all {len(TASKS)} tasks have all {PLANNED_SEEDS} seeds" if partial else "")
+           + ". Only the seeds every task has count (the lowest seed numbers first). This is the test of the "
+           "abstract's \"improved performance\" (the introduction's \"superior performance\") in general.", "",
            "| comparison | tasks | seeds per task | metric | P(X > PPO) [95% CI] | verdict |", "|---|---|---|---|---|---|"]
     if not tasks:
         return out + ["", "(no task has finished runs of every variant yet)"]
@@ -414,6 +492,10 @@ def lambda_section(study, sweep, missing):
             continue
         ppo = {m: seed_scores(study.get((task, "ppo"), []), m, LAMBDA_SEEDS) for m in ("final", "auc")}
         points = {m: lambda_points(task, study, sweep, m) for m in ("final", "auc")}
+        if len(ppo["final"]):  # the baseline at the same seeds
+            cells = [bootstrap(ppo[m][:, None], lambda z: np.array([np.mean(z)])) for m in ("final", "auc")]
+            out.append(f"| {task} | ppo | 0 | {len(ppo['final'])} | " + " | | ".join(
+                f"{m[0]:.1f} [{ci[0][0]:.1f}, {ci[1][0]:.1f}]" for m, ci in cells) + " | |")
         for variant, (lams, means, lows, highs) in points["final"].items():
             for i, lam in enumerate(lams):
                 cells = []
@@ -470,7 +552,10 @@ APART_RULES = [
 def clip_apart_section(joint, apart, missing):
     """The clip-apart arm against the study: the verdicts, the clip's own effect, the deficit and the mechanism."""
     out = ["", "## The gradient clip apart (Algorithm 1, lines 7 and 9)", "", *"\n\n".join(APART_RULES).split("\n"),
-           "", "| task | claim metric | comparison | P(X > Y) [95% CI] | verdict |", "|---|---|---|---|---|"]
+           "", "The clip apart per task and variant: mean over seeds [95% CI], as the study's table above.", "",
+           *means_table(apart), "", DETECTABLE_NOTE, "",
+           "| task | claim metric | comparison | P(X > Y) [95% CI] | verdict | detectable effect |",
+           "|---|---|---|---|---|---|"]
     rows = [(t, f"{x}-apart", f"{y}-{c}", (t, x), (t, y), a, b) for t in TASKS for x in VARIANTS[1:3]
             for y, c, a, b in (("ppo", "apart", apart, apart), ("ppo", "joint", apart, joint))]
     rows += [(t, f"{x}-apart", f"{x}-joint", (t, x), (t, x), apart, joint) for t in TASKS for x in VARIANTS[:3]]
@@ -483,7 +568,8 @@ def clip_apart_section(joint, apart, missing):
         own = xkey == ykey  # the clip's own effect on a variant
         word = verdict(lo, hi, n, names=("apart", "joint") if own else None,
                        equivalence=claim == "equal performance" and not own)
-        out.append(f"| {task} | {metric} | {xname} > {yname} | {p:.2f} [{lo:.2f}, {hi:.2f}] | {word} |")
+        mde = detectable(*(np.array([g[metric] for g in grp[key]]) for grp, key in ((xs, xkey), (ys, ykey))))
+        out.append(f"| {task} | {metric} | {xname} > {yname} | {p:.2f} [{lo:.2f}, {hi:.2f}] | {word} | {mde:.2f} |")
     tasks = [t for t in TASKS if all((t, v) in arm for v in VARIANTS[:3] for arm in (joint, apart))]
     if not tasks:
         return out + ["", "(no task has finished clip-apart runs of every variant yet)"] + missing_line(
@@ -519,30 +605,65 @@ def clip_apart_section(joint, apart, missing):
 
 
 def mechanism_cells(joint, apart, tasks):
-    """Rule 4's cells: (task, form, clip, normalised return, KL ratio, explained-variance gap)."""
+    """Rule 4's cells: (task, form, clip, normalised return, KL ratio, explained-variance gap, and, outside the rule,
+    the entropy gaps X - PPO of the final entropy and of the second half's mean)."""
     init, _ = normaliser(joint, tasks)
-    cells = []
+    cells, keys = [], ("final", "kl", "ev", "entropy_final", "entropy_late")
     for i, task in enumerate(tasks):
         for clip, arm in (("joint", joint), ("apart", apart)):
-            ppo = {k: np.mean([g[k] for g in arm[task, "ppo"]]) for k in ("final", "kl", "ev")}
+            ppo = {k: np.mean([g[k] for g in arm[task, "ppo"]]) for k in keys}
             for x in VARIANTS[1:3]:
-                mine = {k: np.mean([g[k] for g in arm[task, x]]) for k in ("final", "kl", "ev")}
+                mine = {k: np.mean([g[k] for g in arm[task, x]]) for k in keys}
                 cells.append((task, x, clip, (mine["final"] - init[i]) / (ppo["final"] - init[i]),
-                              mine["kl"] / ppo["kl"], ppo["ev"] - mine["ev"]))
+                              mine["kl"] / ppo["kl"], ppo["ev"] - mine["ev"],
+                              mine["entropy_final"] - ppo["entropy_final"], mine["entropy_late"] - ppo["entropy_late"]))
     return cells
 
 
-def spearman_ci(ret, kl, ev):
-    """rho(return, KL ratio), rho(return, EV gap) and |rho_KL| - |rho_EV|, each with a 95% CI over resampled cells."""
-    from scipy.stats import spearmanr
+def spearman_rows(x, y):
+    """Spearman's rho along the last axis (Pearson's r of the ranks, as scipy.stats.spearmanr, for many rows at
+    once); NaN where one side is constant."""
+    from scipy.stats import rankdata
 
+    rx, ry = (rankdata(v, axis=-1) for v in (x, y))
+    rx, ry = rx - rx.mean(-1, keepdims=True), ry - ry.mean(-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (rx * ry).sum(-1) / np.sqrt((rx ** 2).sum(-1) * (ry ** 2).sum(-1))
+
+
+def spearman_ci(ret, a, b):
+    """rho(return, a), rho(return, b) and |rho_a| - |rho_b|, each with a 95% CI from REPS resamples of the cells."""
     def stats(idx):
-        rk, re = spearmanr(ret[idx], kl[idx])[0], spearmanr(ret[idx], ev[idx])[0]
-        return np.array([rk, re, abs(rk) - abs(re)])
-    rng = np.random.default_rng(0)
-    boot = np.array([stats(rng.integers(0, len(ret), len(ret))) for _ in range(REPS)])
+        ra, rb = spearman_rows(ret[idx], a[idx]), spearman_rows(ret[idx], b[idx])
+        return np.stack([ra, rb, abs(ra) - abs(rb)], -1)
+    boot = stats(np.random.default_rng(SEED).integers(0, len(ret), (REPS, len(ret))))
     lo, hi = np.nanpercentile(boot, [100 * (1 - CI) / 2, 100 * (1 + CI) / 2], axis=0)
     return stats(np.arange(len(ret))), lo, hi
+
+
+SENSITIVITY_DROP = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")  # where explained variance says little
+MECHANISM_SENSITIVITY = (
+    "Sensitivity check (outside rule 4, added after its result): the same test without "
+    f"{' and '.join(SENSITIVITY_DROP)}, where the explained-variance gap is not a measure of the critic's fit: on "
+    "InvertedPendulum-v4 every variant's return sits at the ceiling (1000), and on InvertedDoublePendulum-v4 single "
+    "updates' explained variance falls to -422, -469 and -1988 (in three PPO runs).")
+ENTROPY_NOTE = (
+    "Exploratory, outside the pre-registered rules: the policy's entropy. Per cell the entropy gap X - PPO (the same "
+    "clip's), of the final entropy and of its mean over the second half of training (means over seeds), and "
+    "Spearman's rho of the normalised return against each gap, with rule 4's resampling; *tracks the return* where "
+    "the CI excludes 0 (no direction was fixed beforehand).")
+
+
+def mechanism_verdicts(sel, names=("the KL ratio", "the EV gap"), signs=(1, -1)):
+    """Rule 4's verdict words on rho(return, a) and rho(return, b) for the cells sel [(return, a, b)]."""
+    point, lo, hi = spearman_ci(*np.asarray(sel, dtype=float).T)
+    words = [f"{name} tracks the return" for i, (name, sign) in enumerate(zip(names, signs))
+             if (lo[i] > 0 if sign > 0 else hi[i] < 0 if sign < 0 else lo[i] > 0 or hi[i] < 0)]
+    if signs == (1, -1):
+        words += [f"{names[0]} tracks it better"] if lo[2] > 0 else [f"{names[1]} tracks it better"] if hi[2] < 0 \
+            else []
+    cells = " | ".join(f"{point[i]:.2f} [{lo[i]:.2f}, {hi[i]:.2f}]" for i in range(3 if signs == (1, -1) else 2))
+    return f"{len(sel)} | {cells} | {'; '.join(words) or 'neither is shown to track the return'}"
 
 
 def mechanism_section(joint, apart, tasks):
@@ -551,25 +672,33 @@ def mechanism_section(joint, apart, tasks):
            "explained-variance gap, against the same clip's PPO:", "",
            "| task | form | return joint | return apart | KL ratio joint | KL ratio apart | EV gap joint | "
            "EV gap apart |", "|---|---|---|---|---|---|---|---|"]
-    by = {(t, x, c): (r, k, e) for t, x, c, r, k, e in cells}
+    by = {(t, x, c): rest for t, x, c, *rest in cells}
     for task in tasks:
         for x in VARIANTS[1:3]:
             j, a = by[task, x, "joint"], by[task, x, "apart"]
             out.append(f"| {task} | {x} | {j[0]:.2f} | {a[0]:.2f} | {j[1]:.2f} | {a[1]:.2f} | {j[2]:.3f} | "
                        f"{a[2]:.3f} |")
-    out += ["", "| cells | n | rho(return, KL ratio) [95% CI] | rho(return, EV gap) [95% CI] | "
+    head = ["| cells | n | rho(return, KL ratio) [95% CI] | rho(return, EV gap) [95% CI] | "
             "abs(rho_KL) - abs(rho_EV) [95% CI] | verdict |", "|---|---|---|---|---|---|"]
-    for name, clips in (("joint", ("joint",)), ("apart", ("apart",)), ("pooled", ("joint", "apart"))):
-        sel = np.array([c[3:] for c in cells if c[2] in clips], dtype=float)
-        point, lo, hi = spearman_ci(*sel.T)
-        words = []
-        words += ["the KL ratio tracks the return"] if lo[0] > 0 else []
-        words += ["the EV gap tracks the return"] if hi[1] < 0 else []
-        words += ["the KL ratio tracks it better"] if lo[2] > 0 else ["the EV gap tracks it better"] if hi[2] < 0 \
-            else []
-        out.append(f"| {name} | {len(sel)} | " + " | ".join(f"{point[i]:.2f} [{lo[i]:.2f}, {hi[i]:.2f}]"
-                                                             for i in range(3)) +
-                   f" | {'; '.join(words) or 'neither is shown to track the return'} |")
+    pools = (("joint", ("joint",)), ("apart", ("apart",)), ("pooled", ("joint", "apart")))
+    out += ["", *head]
+    out += [f"| {name} | " + mechanism_verdicts([c[3:6] for c in cells if c[2] in clips]) + " |"
+            for name, clips in pools]
+    out += ["", MECHANISM_SENSITIVITY, "", *head]
+    out += [f"| {name}, without the two | " + mechanism_verdicts(
+        [c[3:6] for c in cells if c[2] in clips and c[0] not in SENSITIVITY_DROP]) + " |" for name, clips in pools]
+    out += ["", "### The policy's entropy beside the mechanism (exploratory)", "", ENTROPY_NOTE, "",
+            "| task | form | entropy gap joint, final | joint, second half | apart, final | apart, second half |",
+            "|---|---|---|---|---|---|"]
+    for task in tasks:
+        for x in VARIANTS[1:3]:
+            j, a = by[task, x, "joint"], by[task, x, "apart"]
+            out.append(f"| {task} | {x} | {j[3]:.2f} | {j[4]:.2f} | {a[3]:.2f} | {a[4]:.2f} |")
+    out += ["", "| cells | n | rho(return, entropy gap, final) [95% CI] | rho(return, entropy gap, second half) "
+            "[95% CI] | reading |", "|---|---|---|---|---|"]
+    out += [f"| {name} | " + mechanism_verdicts([(c[3], c[6], c[7]) for c in cells if c[2] in clips],
+                                                 names=("the final entropy gap", "the second half's gap"),
+                                                 signs=(0, 0)) + " |" for name, clips in pools]
     return out
 
 
@@ -580,9 +709,9 @@ FRESH_RULES = (
     "the batched engine) and `sb3-ppo` (benchmarks/sb3_ppo.py), 999,424 steps each, the paper's settings; "
     "P(ppo > sb3-ppo) on final return and on area under the curve with the anchor's verdict rule, on these "
     f"{len(FRESH_SEEDS)} seeds alone (not pooled with seeds 1-10). What each outcome means: where the final-return "
-    "CI lies below 0.5 (SB3 higher) the 10-seed gap holds, the README says so and the piece that differs is searched "
-    "for one swap at a time; where it lies above 0.5, hjbppo's PPO is the higher one and the README says so; where "
-    "it holds 0.5, the 10-seed gap did not replicate on fresh seeds, and the README says so with both CIs.")
+    "CI lies below 0.5 (SB3 higher) the 10-seed gap holds, and some piece of hjbppo's PPO differs from SB3's in "
+    "effect; where it lies above 0.5, hjbppo's PPO is the higher one; where it holds 0.5, the 10-seed gap did not "
+    "replicate on fresh seeds.")
 
 
 def fresh_section(fresh, missing):
@@ -779,15 +908,8 @@ def missing_line(what, missing):
     return ["", f"Unfinished or missing {what} ({len(missing)}): {names}"] if missing else []
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--results", default="results")
-    args = p.parse_args(argv)
-    runs, missing = load(args.results)
-    sweep, sweep_missing = load_lambda(args.results)
-    if not runs:
-        raise SystemExit(f"plot.py: error: no finished runs under {args.results}; run benchmarks/replicate.py first")
-    figures = os.path.join(args.results, "figures")
+def draw_figures(figures, runs, sweep, apart, fresh):
+    """Every figure but the forest plot (drawn from the summary's text): reward curves, losses, lambda, the arms."""
     os.makedirs(figures, exist_ok=True)
     tasks = [t for t in TASKS if any((t, v) in runs for v in VARIANTS)]
     reward = "return (50-episode mean)"
@@ -796,8 +918,6 @@ def main(argv=None):
     drawn.update({f"hjb_loss_{form}.png": curves(runs, f"mse_f_{form}", tasks, f"MSE_f ({form} form)", log=True,
                                                  variants=VARIANTS[:3]) for form in ("paper", "consistent")})
     drawn["bellman_loss.png"] = curves(runs, "mse_u", tasks, "MSE_u", log=True)
-    apart, apart_missing = load_arm(args.results, "clip-apart")
-    fresh, fresh_missing = load_arm(args.results, "sb3-fresh")
     apart_tasks = [t for t in TASKS if any((t, v) in apart for v in VARIANTS[:3])]
     if apart_tasks:
         drawn["rewards_clip_apart.png"] = clip_apart_figure(runs, apart, apart_tasks, reward)
@@ -811,14 +931,34 @@ def main(argv=None):
     for name, fig in drawn.items():
         fig.savefig(os.path.join(figures, name), dpi=110)
         plt.close(fig)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--results", default="results")
+    p.add_argument("--seed", type=int, default=SEED, help="the bootstrap's resampling seed (summary.md's: 0)")
+    p.add_argument("--summary", default=None, help="where the summary goes (default: <results>/summary.md)")
+    p.add_argument("--no-figures", action="store_true", help="the summary alone")
+    args = p.parse_args(argv)
+    globals()["SEED"] = args.seed
+    runs, missing = load(args.results)
+    sweep, sweep_missing = load_lambda(args.results)
+    if not runs:
+        raise SystemExit(f"plot.py: error: no finished runs under {args.results}; run benchmarks/replicate.py first")
+    figures = os.path.join(args.results, "figures")
+    apart, apart_missing = load_arm(args.results, "clip-apart")
+    fresh, fresh_missing = load_arm(args.results, "sb3-fresh")
+    if not args.no_figures:
+        draw_figures(figures, runs, sweep, apart, fresh)
     joint = {k: [scores(r) for r in v] for k, v in runs.items()}
     summary = "\n".join(table(runs, missing) + lambda_section(runs, sweep, sweep_missing) + clip_apart_section(
         joint, {k: [scores(r) for r in v] for k, v in apart.items()}, apart_missing) + fresh_section(
         fresh, fresh_missing) + step_section(args.results) + early_dip_section(runs, apart, joint, args.results))
     summary += "\n"
-    with open(os.path.join(args.results, "summary.md"), "w") as f:
+    with open(args.summary or os.path.join(args.results, "summary.md"), "w") as f:
         f.write(summary)
-    print(summary)
+    if not args.no_figures:
+        forest_figure(summary).savefig(os.path.join(figures, "forest.png"), dpi=110)
     done = [sum(len(v) for k, v in runs.items() if (k[1] == "sb3-ppo") == anchor) for anchor in (False, True)]
     left = [sum((m[1] == "sb3-ppo") == anchor for m in missing) for anchor in (False, True)]
     print(f"figures in {figures}; finished (unfinished) runs: study {done[0]} ({left[0]}), SB3 anchor {done[1]} "

@@ -204,6 +204,32 @@ def test_a_run_that_outlives_a_killed_sweep_finishes_and_is_not_trained_twice(tm
     assert final.returncode == 0 and ": skipped" in final.stdout
 
 
+def test_a_run_locked_by_a_trainer_outside_the_sweep_is_busy_not_restarted_nor_failed(tmp_path):
+    """A real process holds the run's own lock (as `hjbppo.py --resume` of it would): the sweep reports the run busy,
+    naming the holder, leaves its directory as it was, and trains the other run; once the holder ends, it trains it."""
+    argv = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--sb3-tasks", "--seeds", "1", "--lambda-tasks",
+            "--arms", "--total-timesteps", "2048", "--results", str(tmp_path), "--workers", "1", "--engine", "hjbppo"]
+    run = tmp_path / "Reacher-v4" / "ppo" / "seed1"
+    run.mkdir(parents=True)
+    (run / "progress.csv").write_text("left as it is\n")
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; sys.path.insert(0, sys.argv[1]); import hjbppo; "
+                               "lock = hjbppo.lock_run_dir(sys.argv[2]); print('locked', flush=True); time.sleep(300)",
+                               os.path.dirname(HERE), str(run)], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline() == "locked\n"
+    try:
+        busy = sweep(*argv, timeout=300)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert busy.returncode == 1 and "1/2 jobs complete, 0 failed, 1 busy in another process" in busy.stdout, busy.stdout
+    assert f"{run} is being trained by pid {holder.pid} on host {os.uname().nodename}" in busy.stdout
+    assert (run / "progress.csv").read_text() == "left as it is\n" and not (run / "config.json").exists()
+    assert (tmp_path / "Reacher-v4" / "hjbppo" / "seed1" / "eval.json").exists()
+    shutil.rmtree(run)  # not a run: the sweep would start it over all the same (no checkpoint)
+    after = sweep(*argv, timeout=300)
+    assert after.returncode == 0 and (run / "eval.json").exists(), after.stdout
+
+
 def test_a_failing_run_is_reported_and_the_sweep_goes_on(tmp_path):
     blocker = tmp_path / "Reacher-v4" / "hjbppo"
     blocker.mkdir(parents=True)
@@ -290,7 +316,7 @@ def test_plot_draws_a_partial_sweep_and_lists_what_is_missing(local_results, tmp
                           capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stderr
     figures = sorted(os.listdir(results / "figures"))
-    assert figures == ["bellman_loss.png", "hjb_loss_consistent.png", "hjb_loss_paper.png", "rewards_Reacher-v4.png",
+    assert figures == ["bellman_loss.png", "forest.png", "hjb_loss_consistent.png", "hjb_loss_paper.png", "rewards_Reacher-v4.png",
                        "rewards_clip_apart.png", "rewards_grid.png", "rewards_sb3_fresh.png"]
     assert all((results / "figures" / f).stat().st_size > 10_000 for f in figures)
     summary = (results / "summary.md").read_text()
@@ -305,7 +331,8 @@ def synthetic_run(steps, returns, last_step, seed=1):
     return {"seed": seed, "eval": 0.0, "episodes": {"global_step": np.asarray(steps, float),
                                                     "episodic_return": np.asarray(returns, float)},
             "progress": {"global_step": np.array([last_step], float), "episodic_return": np.array([returns[0]], float),
-                         "approx_kl": np.array([0.01]), "explained_variance": np.array([0.9])}}
+                         "approx_kl": np.array([0.01]), "explained_variance": np.array([0.9]),
+                         "entropy": np.array([1.0])}}
 
 
 def test_final_return_counts_only_the_episodes_of_the_last_100k_steps():
@@ -418,7 +445,8 @@ def test_actor_share_is_what_the_joint_clip_leaves_the_actor():
 def synthetic_scores(rng, shift, seeds=4):
     """{(task, variant): [scores]} for every study cell, random but fixed: shift[variant] moves its returns."""
     return {(t, v): [{"seed": k, "final": 10.0 + shift.get(v, 0.0) + rng.normal(), "auc": 5.0 + rng.normal(),
-                      "init": rng.normal(), "kl": rng.uniform(0.01, 0.05), "ev": rng.uniform(0.5, 1.0)}
+                      "init": rng.normal(), "kl": rng.uniform(0.01, 0.05), "ev": rng.uniform(0.5, 1.0),
+                      "entropy_final": rng.normal(), "entropy_late": rng.normal(), "eval": rng.normal()}
                      for k in range(1, seeds + 1)] for t in plot.TASKS for v in plot.VARIANTS[:3]}
 
 
@@ -439,17 +467,124 @@ def test_clip_apart_deficit_and_mechanism_by_hand(monkeypatch):
         row = re.search(rf"\n\| {x} \| ([-\d.]+) \[.*?\] \| ([-\d.]+) \[.*?\] \| ([-\d.]+) \[.*?\] \| ([-\d.]+) \[", out)
         assert [float(g) for g in row.groups()] == pytest.approx(
             [d_joint, d_apart, d_joint - d_apart, (d_joint - d_apart) / d_joint], abs=6e-4)
-    cells = []  # (return, KL ratio, EV gap) per (task, form) of the joint clip, by a slow loop
+    cells = []  # (task, return, KL ratio, EV gap, entropy gaps) per (task, form) of the joint clip, by a slow loop
+    keys = ("final", "kl", "ev", "entropy_final", "entropy_late")
     for t in plot.TASKS:
-        mean = {(v, k): np.mean([g[k] for g in joint[t, v]]) for v in plot.VARIANTS[:3] for k in ("final", "kl", "ev")}
+        mean = {(v, k): np.mean([g[k] for g in joint[t, v]]) for v in plot.VARIANTS[:3] for k in keys}
         for x in ("hjbppo", "hjbppo-consistent"):
-            cells.append(((mean[x, "final"] - init[t]) / (mean["ppo", "final"] - init[t]),
-                          mean[x, "kl"] / mean["ppo", "kl"], mean["ppo", "ev"] - mean[x, "ev"]))
-    ret, kl, ev = np.array(cells).T
+            cells.append((t, (mean[x, "final"] - init[t]) / (mean["ppo", "final"] - init[t]),
+                          mean[x, "kl"] / mean["ppo", "kl"], mean["ppo", "ev"] - mean[x, "ev"],
+                          mean[x, "entropy_final"] - mean["ppo", "entropy_final"],
+                          mean[x, "entropy_late"] - mean["ppo", "entropy_late"]))
+    ret, kl, ev, ent_final, ent_late = np.array([c[1:] for c in cells]).T
     row = re.search(r"\n\| joint \| 20 \| ([-\d.]+) \[.*?\] \| ([-\d.]+) \[", out)
     assert [float(g) for g in row.groups()] == pytest.approx([spearmanr(ret, kl)[0], spearmanr(ret, ev)[0]], abs=6e-3)
+    keep = np.array([c[0] not in plot.SENSITIVITY_DROP for c in cells])  # the sensitivity check: 16 cells
+    row = re.search(r"\n\| joint, without the two \| 16 \| ([-\d.]+) \[.*?\] \| ([-\d.]+) \[", out)
+    assert [float(g) for g in row.groups()] == pytest.approx([spearmanr(ret[keep], kl[keep])[0],
+                                                              spearmanr(ret[keep], ev[keep])[0]], abs=6e-3)
+    row = re.search(r"\n\| joint \| 20 \| ([-\d.]+) \[[-\d., ]+\] \| ([-\d.]+) \[[-\d., ]+\] \| (neither|the)", out)
+    assert [float(g) for g in row.groups()[:2]] == pytest.approx([spearmanr(ret, ent_final)[0],
+                                                                 spearmanr(ret, ent_late)[0]], abs=6e-3)
+    first = re.search(r"\| HalfCheetah-v4 \| hjbppo \| ([-\d.]+) \| ([-\d.]+) \| [-\d.]+ \| [-\d.]+ \|\n", out)
+    assert [float(g) for g in first.groups()] == pytest.approx([ent_final[0], ent_late[0]], abs=6e-3)
     assert re.search(r"\| Hopper-v4 \| final \| ppo-apart > ppo-joint \| [\d.]+ \[[\d.]+, [\d.]+\] \| apart higher", out)
     assert "| hjbppo-consistent-apart > hjbppo-consistent-joint | final |" in out  # across tasks, each variant
+
+
+def test_spearman_ci_resamples_are_scipys_rho_and_the_detectable_effect_is_the_analytic_one():
+    """The vectorised rho of every resample is scipy's spearmanr of that resample (ties included); without ties the
+    permutation standard deviation of P(X > Y) is sqrt((n + m + 1) / (12 n m)) (Mann-Whitney's null variance)."""
+    from scipy.stats import norm, spearmanr
+    rng = np.random.default_rng(5)
+    ret, a, b = rng.normal(size=(3, 12))
+    a[:4] = 1.0  # ties
+    point, lo, hi = plot.spearman_ci(ret, a, b)
+    assert point == pytest.approx([spearmanr(ret, a)[0], spearmanr(ret, b)[0],
+                                   abs(spearmanr(ret, a)[0]) - abs(spearmanr(ret, b)[0])])
+    idx = np.random.default_rng(0).integers(0, 12, (300, 12))  # resamples, as the CI draws them
+    slow = np.array([spearmanr(ret[i], a[i])[0] for i in idx])
+    np.testing.assert_allclose(plot.spearman_rows(ret[idx], a[idx]), slow, rtol=1e-12, atol=1e-12)
+    assert lo[0] < point[0] < hi[0] and lo[2] < hi[2]
+    x, y = rng.normal(size=10), rng.normal(size=10) + 5
+    analytic = (norm.ppf(0.975) + norm.ppf(0.8)) * np.sqrt(21 / 1200)
+    assert plot.detectable(x, y, reps=20000) == pytest.approx(analytic, rel=0.02)
+    assert plot.detectable(np.zeros(10), np.zeros(10)) == 0.0  # all tied: no comparison can detect anything
+
+
+def step_run(seed, dips, kl):
+    """A 40-update Reacher-v4 run: one episode ending in each update, return -10, or falling to -20 from update 20
+    on where it dips (drawdown 10); approx_kl constant."""
+    steps = np.arange(1, 41) * 2048.0
+    returns = np.where((np.arange(1, 41) >= 20) & dips, -20.0, -10.0)
+    return {"seed": seed, "eval": 0.0, "episodes": {"global_step": steps, "episodic_return": returns},
+            "progress": {"global_step": steps, "episodic_return": returns, "approx_kl": np.full(40, kl)}}
+
+
+@pytest.mark.parametrize("arm_dips,word", [(20, "not the step"), (1, "the step explains it"), (8, "partly")])
+def test_step_test_counts_dips_and_reads_them_by_its_rule(monkeypatch, arm_dips, word):
+    """ppo dips in 20 of 30 runs, hjbppo in none; the smaller-step arms in arm_dips: Fisher's test (scipy's) and rule
+    5's reading, by hand: like PPO, like HJBPPO, or in between."""
+    from scipy.stats import fisher_exact
+    dips = {"ppo": 20, "hjbppo": 0, "hjbppo-consistent": 0, **{a: arm_dips for a in plot.STEP_ARMS}}
+    kls = {"ppo": 0.008, "hjbppo": 0.004, "hjbppo-consistent": 0.006, **{a: 0.005 for a in plot.STEP_ARMS}}
+    runs = {("Reacher-v4", v): [step_run(41 + k, k < dips[v], kls[v]) for k in range(30)] for v in dips}
+    monkeypatch.setattr(plot, "load_step", lambda results, arm, variants, seeds: (
+        {k: v for k, v in runs.items() if k[1] in variants} if arm == "reacher-step" else {}, []))
+    monkeypatch.setattr(plot, "REPS", 50)
+    out = "\n".join(plot.step_section("unused"))
+    for arm in plot.STEP_ARMS:
+        row = [c.strip() for c in next(line for line in out.splitlines() if line.startswith(f"| {arm} |")).split("|")]
+        assert row[3] == f"{arm_dips} of 30" and row[6] == "0.005" and row[7] == "1.25"
+        assert row[4] == f"{fisher_exact([[arm_dips, 30 - arm_dips], [20, 10]])[1]:.2g}"  # as printed: 2 digits
+        assert row[5] == f"{fisher_exact([[arm_dips, 30 - arm_dips], [0, 30]])[1]:.2g}"
+        assert row[10] == {"not the step": "like PPO", "the step explains it": "like HJBPPO", "partly": "between"}[word]
+    assert f"Verdict (rule 5): **{word}**." in out
+
+
+def test_early_dip_rule_is_the_absolute_one_on_reacher_and_scales_with_the_range():
+    """Rule 4 of the early dips: the threshold is 5 / Reacher-v4's range, so a Reacher-v4 run dips exactly when its
+    drawdown exceeds 5; on a task with ten times the range, ten times the fall."""
+    rng = np.random.default_rng(2)
+    joint = {(t, v): [{"seed": k, "init": -5.0, "final": 40.0 if t == "Reacher-v4" else 445.0}
+                      for k in range(1, 4)] for t in plot.TASKS for v in plot.VARIANTS[:3]}
+    init, ppo_final = plot.normaliser(joint, plot.TASKS)
+    scale = dict(zip(plot.TASKS, ppo_final - init))
+    threshold = plot.STEP_DIP / scale["Reacher-v4"]
+    for fall in rng.uniform(0, 10, 50):
+        run = step_run(1, True, 0.01)
+        run["episodes"]["episodic_return"] = np.where(run["episodes"]["episodic_return"] < -15, -10 - fall, -10.0)
+        assert plot.early_drawdown(run) == pytest.approx(fall)
+        assert (plot.early_drawdown(run) / scale["Reacher-v4"] > threshold) == (fall > 5)
+        run["episodes"]["episodic_return"] *= 10  # ten times the fall, on Ant-v4's ten times larger range
+        assert (plot.early_drawdown(run) / scale["Ant-v4"] > threshold) == (fall > 5)
+    curve = plot.update_curve([2048, 3 * 2048], np.array([-1.0, -3.0]), updates=4)
+    assert np.isnan(curve[1]) and np.isnan(curve[3]) and curve[0] == -1 and curve[2] == -3
+
+
+def test_the_forest_figure_plots_summary_mds_verdict_numbers():
+    """The README's figure, drawn from the committed summary.md: every plotted point and CI is the P(X > PPO) [CI] of
+    that task, form and clip in summary.md's tables (read here cell by cell), 40 of them."""
+    text = open(os.path.join(os.path.dirname(HERE), "results", "summary.md")).read()
+    expected = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        for col, clip in ((3, "joint"), (2, "apart")):  # the study's table has a claim column, the clip-apart's not
+            if len(cells) > col + 1 and re.fullmatch(r"(hjbppo|hjbppo-consistent)(-apart)? > ppo(-apart)?", cells[col]):
+                form = cells[col].split(" > ")[0].removesuffix("-apart")
+                if cells[col].endswith("ppo-apart") == (clip == "apart") and cells[0] in plot.TASKS:
+                    p, lo, hi = map(float, re.findall(r"[\d.]+", cells[col + 1]))
+                    expected[cells[0], plot.FOREST[form, clip]] = (p, lo, hi)
+    ax = plot.forest_figure(text).axes[0]
+    tasks = [label.get_text().split(" (")[0] for label in ax.get_yticklabels()]
+    plotted = {}
+    for container in ax.containers:
+        line, _, (bars,) = container.lines
+        for x, y, segment in zip(line.get_xdata(), line.get_ydata(), bars.get_segments()):
+            plotted[tasks[round(y)], container.get_label()] = (x, segment[0][0], segment[1][0])
+    assert len(expected) == 40 and plotted.keys() == expected.keys()
+    for key, values in expected.items():
+        assert plotted[key] == pytest.approx(values, abs=1e-9), key
 
 
 def test_fresh_anchor_rows_are_the_two_arms_probability_of_improvement():
