@@ -393,8 +393,7 @@ def quiet_libraries():  # notes that are not the user's: Gymnasium's on v4, Reco
     threading.excepthook = lambda hook_args: type(hook_args.thread).__name__ == "_AsyncWriterThread" or \
         threading.__excepthook__(hook_args)  # TensorBoard's writer on a full disk: its next write raises it in train
     if importlib.util.find_spec("mujoco"):  # MuJoCo's warnings in one line each, less the v4 models' deprecations
-        __import__("mujoco").set_mju_user_warning(lambda message: "deprecated" in message or print(message,
-                                                                                                   file=sys.stderr))
+        __import__("mujoco").set_mju_user_warning(lambda text: "deprecated" in text or print(text, file=sys.stderr))
 
 def make_env(env_id, **kwargs):
     quiet_libraries()
