@@ -239,7 +239,7 @@ def trainer(run_dir):
     try:
         with open(os.path.join(run_dir, "run.lock"), "r+") as f:
             fcntl.lockf(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # free: nobody trains it (closing the file releases it)
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # no run there yet (or a file in its place: that job fails)
         return None
     except (BlockingIOError, PermissionError):
         with open(os.path.join(run_dir, "run.lock")) as f:

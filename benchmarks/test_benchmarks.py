@@ -93,7 +93,8 @@ def kill_tree(pid):
 
 def killed_then_rerun(tmp_path, variants, **extra):
     """Start a sweep of `variants` on Reacher-v4 (6 updates, a checkpoint every 2), SIGKILL it and its runs once each
-    has logged 4 updates, rerun it; return its progress.csv paths and the config.json mtimes before the rerun."""
+    has logged 4 updates, rerun it; each run's config.json records its resume (exact, but for SB3's fresh
+    episodes). Returns the progress.csv paths."""
     argv = ["--tasks", "Reacher-v4", "--variants", *variants, "--sb3-tasks", "Reacher-v4", "--seeds", "1",
             "--lambda-tasks", "--arms", "--total-timesteps", "12288", "--checkpoint-every", "2", "--results", str(tmp_path),
             "--workers", str(len(variants))]
@@ -107,7 +108,6 @@ def killed_then_rerun(tmp_path, variants, **extra):
     proc.wait()
     assert all(p.exists() and len(read_csv(p)) >= 4 for p in progress), "a run did not get past its second checkpoint"
     assert not any((p.parent / "eval.json").exists() for p in progress), "the kill came too late to test anything"
-    written = [(p.parent / "config.json").stat().st_mtime_ns for p in progress]
     rerun = sweep(*argv, timeout=600)
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr
     assert f"{len(variants)}/{len(variants)} jobs complete, 0 failed" in rerun.stdout
@@ -118,9 +118,12 @@ def killed_then_rerun(tmp_path, variants, **extra):
         steps = [int(r["global_step"]) for r in read_csv(p.parent / "episodes.csv")]
         assert steps == sorted(set(steps)) and steps[-1] <= 12288  # no episode logged twice
         assert (p.parent / "eval.json").exists()
+        resumes = json.loads((p.parent / "config.json").read_text())["resumes"]  # a run started over has none
+        exact = "fresh episodes" if p.parent.parent.name == "sb3-ppo" else "exact"
+        assert resumes and all(r["env_state"] == exact and r["global_step"] >= 2048 for r in resumes), resumes
     again = sweep(*argv, timeout=120)  # a finished sweep is all skips
     assert again.returncode == 0 and again.stdout.count(": skipped") == len(variants)
-    return progress, written
+    return progress
 
 
 def test_killed_sweep_rerun_finishes_every_run_once(tmp_path):
@@ -128,9 +131,10 @@ def test_killed_sweep_rerun_finishes_every_run_once(tmp_path):
 
 
 def test_killed_sb3_run_resumes_from_its_checkpoint(tmp_path):
-    (progress,), (written,) = killed_then_rerun(tmp_path, ("sb3-ppo",))
+    (progress,) = killed_then_rerun(tmp_path, ("sb3-ppo",))
     assert (progress.parent / "checkpoint.zip").exists()
-    assert (progress.parent / "config.json").stat().st_mtime_ns == written  # resumed: a run started over rewrites it
+    resumes = json.loads((progress.parent / "config.json").read_text())["resumes"]
+    assert all(r["engine"] == "benchmarks/sb3_ppo.py" for r in resumes), resumes
 
 
 def test_ctrl_c_checkpoints_the_running_job_and_starts_no_other(tmp_path):
