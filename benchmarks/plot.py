@@ -143,18 +143,32 @@ def drawdown(curve):
     return float(np.max(np.maximum.accumulate(curve) - curve))
 
 
-def bootstrap(scores, func):
+def bootstrap(scores, func, seed=None):
     """rliable's point estimate and 95% stratified-bootstrap CI. rliable 1.2 resamples with NumPy's global
-    generator whatever random_state it is given, so that generator is seeded here: the same data, the same CI."""
-    np.random.seed(SEED)
+    generator whatever random_state it is given, so that generator is seeded here (SEED, or seed): the same data,
+    the same CI."""
+    np.random.seed(SEED if seed is None else seed)
     point, ci = rly.get_interval_estimates({"x": scores}, func, reps=REPS, confidence_interval_size=CI)
     return point["x"], ci["x"]
 
 
+TIE_EDGE, TIE_SEEDS = 0.02, 20  # the tie rule (TIE_RULE)
+TIE_RULE = (
+    f"Tie rule: a CI bound within {TIE_EDGE} of a verdict's threshold (0.5, or 0.25 and 0.75 for \"equal "
+    f"performance\") can fall on either side of it with the resampling seed, so such a CI is the union of the CIs at "
+    f"{TIE_SEEDS} resampling seeds (the stated seed and the {TIE_SEEDS - 1} after it), and the verdict reads it: a "
+    "verdict near its threshold stands only where it holds at all of them.")
+
+
 def poi(x, y):
-    """P(X > Y) per rliable (Mann-Whitney over seeds) with its stratified-bootstrap CI; x, y: [seeds, tasks]."""
+    """P(X > Y) per rliable (Mann-Whitney over seeds) with its stratified-bootstrap CI; x, y: [seeds, tasks]. Near a
+    threshold, the CI is the union over TIE_SEEDS resampling seeds (TIE_RULE)."""
     point, ci = bootstrap((x, y), probability_of_improvement)
-    return float(point), ci.ravel()
+    lo, hi = ci.ravel()
+    if min(abs(b - t) for b in (lo, hi) for t in (0.25, 0.5, 0.75)) < TIE_EDGE:
+        cis = [bootstrap((x, y), probability_of_improvement, seed=SEED + k)[1].ravel() for k in range(1, TIE_SEEDS)]
+        lo, hi = min(lo, *(c[0] for c in cis)), max(hi, *(c[1] for c in cis))
+    return float(point), np.array([lo, hi])
 
 
 def probability_of_improvement(x, y):
@@ -370,7 +384,7 @@ def table(runs, missing):
            + (f" A verdict below the study's {PLANNED_SEEDS} seeds is interim." if missing else "")
            + " For \"equal performance\" the claim is "
            f"*supported* where the CI lies inside [{EQUIVALENCE[0]}, {EQUIVALENCE[1]}], *contradicted* where it "
-           "excludes 0.5 without lying inside it, otherwise inconclusive.", "", DETECTABLE_NOTE, "",
+           "excludes 0.5 without lying inside it, otherwise inconclusive.", "", TIE_RULE, "", DETECTABLE_NOTE, "",
            "| task | paper's claim | metric | comparison | P(X > Y) [95% CI] | verdict | detectable effect |",
            "|---|---|---|---|---|---|---|"]
     pairs = [(t, x, "ppo", *CLAIMS[t]) for t in TASKS for x in ("hjbppo", "hjbppo-consistent")]

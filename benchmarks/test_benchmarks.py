@@ -496,6 +496,24 @@ def test_clip_apart_deficit_and_mechanism_by_hand(monkeypatch):
     assert "| hjbppo-consistent-apart > hjbppo-consistent-joint | final |" in out  # across tasks, each variant
 
 
+def test_tie_rule_takes_the_union_of_the_cis_at_twenty_seeds_near_a_threshold(monkeypatch):
+    """Near a threshold poi's CI is the union of rliable's CIs at resampling seeds SEED..SEED+19 (recomputed here
+    seed by seed); away from every threshold it is the one seed's CI."""
+    monkeypatch.setattr(plot, "REPS", 500)
+    rng = np.random.default_rng(4)
+    x, y = rng.normal(size=(10, 1)), rng.normal(size=(10, 1))
+    cis = {}
+    for shift in np.linspace(0, 1.5, 61):  # a comparison whose seed-0 lower bound lies near 0.5, and one far away
+        ci = plot.bootstrap((x + shift, y), plot.probability_of_improvement)[1].ravel()
+        near = min(abs(b - t) for b in ci for t in (0.25, 0.5, 0.75)) < plot.TIE_EDGE
+        cis.setdefault(near, (shift, ci))
+    shift, ci = cis[True]
+    union = [plot.bootstrap((x + shift, y), plot.probability_of_improvement, seed=k)[1].ravel() for k in range(20)]
+    assert list(plot.poi(x + shift, y)[1]) == [min(c[0] for c in union), max(c[1] for c in union)]
+    shift, ci = cis[False]
+    assert list(plot.poi(x + shift, y)[1]) == list(ci)
+
+
 def test_spearman_ci_resamples_are_scipys_rho_and_the_detectable_effect_is_the_analytic_one():
     """The vectorised rho of every resample is scipy's spearmanr of that resample (ties included); without ties the
     permutation standard deviation of P(X > Y) is sqrt((n + m + 1) / (12 n m)) (Mann-Whitney's null variance)."""
