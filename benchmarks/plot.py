@@ -9,7 +9,7 @@ forest.png) and results/summary.md (the table, the per-task verdicts with each d
 stability, the across-task verdict, lambda sensitivity, the clip-apart arm with the mechanism and the entropy, the
 fresh SB3 seeds, the Reacher-v4 step test, early dips on every task). Only finished runs (eval.json present) count;
 missing ones are listed. Statistics use rliable's stratified bootstrap (95% CIs, 10,000 resamples, resampling seed
---seed: the same results and seed give the same numbers; summary.md's verdicts are the same at seeds 0-19).
+--seed: the same results and seed give the same numbers), with a tie rule near a verdict's threshold (TIE_RULE).
 """
 import argparse
 import csv
