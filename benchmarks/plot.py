@@ -807,6 +807,11 @@ def load_step(results, arm, variants, seeds):
                       planned)
 
 
+def arm_step_and_dips(group):
+    """An arm's step (rule 2: the median over its runs' steps) and its dips (rule 4), from step_scores."""
+    return float(np.median([g["step"] for g in group])), sum(g["drawdown"] > STEP_DIP for g in group)
+
+
 def fisher(a, b, n_a, n_b):
     from scipy.stats import fisher_exact
 
@@ -820,11 +825,10 @@ def step_pilot_table(results):
            "hjbppo's.", "", "| arm | seeds | step (median approx_kl) | step / hjbppo's | dips |",
            "|---|---|---|---|---|"]
     s = {v: [step_scores(r) for r in runs.get(("Reacher-v4", v), [])] for v in variants}
-    ref = np.median([g["step"] for g in s["hjbppo"]]) if s["hjbppo"] else np.nan
+    ref = arm_step_and_dips(s["hjbppo"])[0] if s["hjbppo"] else np.nan
     for v in variants:
         if s[v]:
-            step = np.median([g["step"] for g in s[v]])
-            dips = sum(g["drawdown"] > STEP_DIP for g in s[v])
+            step, dips = arm_step_and_dips(s[v])
             out.append(f"| {v} | {len(s[v])} | {step:.2g} | {step / ref:.2f} | {dips} of {len(s[v])} |")
     return out + missing_line("pilot runs", missing)
 
@@ -838,12 +842,12 @@ def step_section(results):
     s = {v: [step_scores(r) for r in runs.get(("Reacher-v4", v), [])] for v in variants}
     if not STEP_ARMS or not all(s.values()):
         return out + ["", "(the test's arms have not all finished yet)"] + missing_line("step-test runs", missing)
-    dips = {v: sum(g["drawdown"] > STEP_DIP for g in s[v]) for v in variants}
+    steps, dips = (dict(zip(variants, c)) for c in zip(*(arm_step_and_dips(s[v]) for v in variants)))
     out += ["", f"The test (rules 4-6; seeds {STEP_SEEDS[0]}-{STEP_SEEDS[-1]}):", "",
             "| arm | seeds | dips | Fisher p vs ppo | Fisher p vs hjbppo | step (median approx_kl) | step / hjbppo's | "
             f"area under curve [95% CI] | return at update {STEP_UPDATES} [95% CI] | reading |",
             "|---|---|---|---|---|---|---|---|---|---|"]
-    ref = np.median([g["step"] for g in s["hjbppo"]])
+    ref = steps["hjbppo"]
     readings = []
     for v in variants:
         n = len(s[v])
@@ -860,7 +864,7 @@ def step_section(results):
         for metric in ("auc", "last"):
             m, ci = bootstrap(np.array([[g[metric]] for g in s[v]]), lambda x: np.array([np.mean(x)]))
             cells.append(f"{m[0]:.1f} [{ci[0][0]:.1f}, {ci[1][0]:.1f}]")
-        step = np.median([g["step"] for g in s[v]])
+        step = steps[v]
         out.append(f"| {v} | {n} | {dips[v]} of {n} | " + (f"{p_ppo:.2g}" if v != "ppo" else "") + " | " +
                    (f"{p_hjb:.2g}" if v != "hjbppo" else "") + f" | {step:.2g} | {step / ref:.2f} | " +
                    " | ".join(cells) + f" | {reading} |")
@@ -891,8 +895,8 @@ def early_dip_section(study, apart, joint_scores, results):
     threshold = STEP_DIP / scale["Reacher-v4"]
     dip_runs, _ = load_cells(results, [(("Reacher-v4", v), os.path.join(results, "reacher-dip", "Reacher-v4", v))
                                        for v in ("ppo", "hjbppo", "sb3-ppo")], [])
-    pairs = [(early_drawdown(r) / scale["Reacher-v4"] > threshold, early_drawdown(r) > STEP_DIP)
-             for group in dip_runs.values() for r in group]
+    falls = [early_drawdown(r) for group in dip_runs.values() for r in group]
+    pairs = [(fall / scale["Reacher-v4"] > threshold, fall > STEP_DIP) for fall in falls]
     out += ["", f"Threshold: {threshold:.4f} of the range (Reacher-v4's range {scale['Reacher-v4']:.1f}). On the dip "
             f"test's {len(pairs)} runs the two rules agree on {sum(a == b for a, b in pairs)}.", "",
             "| task | clip | ppo dips | hjbppo dips | Fisher p | hjbppo-consistent dips | Fisher p |",

@@ -18,19 +18,16 @@ import os
 import sys
 
 import numpy as np
-from scipy import stats
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from plot import drawdown, load, poi, update_curve  # noqa: E402
+from plot import STEP_DIP as DIP, STEP_UPDATES as UPDATES, early_drawdown, fisher, load, poi  # noqa: E402
 
-N_STEPS, UPDATES, DIP = 2048, 40, 5.0
 VARIANTS = ("ppo", "hjbppo", "sb3-ppo")
 
 
 def main(results):
     runs, _ = load(results)  # finished runs only (eval.json written)
-    falls = {v: {r["seed"]: drawdown(update_curve(r["episodes"]["global_step"], r["episodes"]["episodic_return"]))
-                 for r in runs.get(("Reacher-v4", v), [])} for v in VARIANTS}
+    falls = {v: {r["seed"]: early_drawdown(r) for r in runs.get(("Reacher-v4", v), [])} for v in VARIANTS}
     if not all(falls.values()) or len({tuple(sorted(f)) for f in falls.values()}) > 1:
         sys.exit(f"reacher_dip.py: {results} lacks finished runs of {', '.join(VARIANTS)} at the same seeds; "
                  "run the sweep in this script's docstring first")
@@ -42,7 +39,7 @@ def main(results):
         dips = int((x[v] > DIP).sum())
         line = f"  {v:8s} dips {dips:2d}/{n}  drawdown median {np.median(x[v]):5.1f}"
         if v != "ppo":
-            _, p = stats.fisher_exact([[dips, n - dips], [ppo_dips, n - ppo_dips]])
+            p = fisher(dips, ppo_dips, n, n)
             point, (lo, hi) = poi(x[v][:, None], x["ppo"][:, None])
             line += f" | vs ppo: Fisher p = {p:.2g}, P(drawdown > ppo's) = {point:.2f} [{lo:.2f}, {hi:.2f}]"
         print(line)

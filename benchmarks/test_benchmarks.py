@@ -20,7 +20,6 @@ sys.path.insert(0, HERE)
 import actor_share  # noqa: E402
 from rliable import metrics  # noqa: E402
 import plot  # noqa: E402
-import reacher_dip  # noqa: E402
 
 TINY = ["--tasks", "Reacher-v4", "--variants", "ppo", "hjbppo", "--seeds", "1", "--total-timesteps", "2048",
         "--lambda-tasks", "--arms"]
@@ -300,10 +299,10 @@ def test_bootstrap_cis_do_not_depend_on_numpys_global_state():
 
 def test_reacher_dip_curve_and_drawdown_by_hand():
     # episodes ending at steps 50, 2048 (update 1), 2049, 4000 (update 2) and 4097 (update 3)
-    curve = reacher_dip.update_curve([50, 2048, 2049, 4000, 4097], np.array([-60.0, -40, -70, -50, -30]), updates=3)
+    curve = plot.update_curve([50, 2048, 2049, 4000, 4097], np.array([-60.0, -40, -70, -50, -30]), updates=3)
     assert curve.tolist() == [-50.0, -60.0, -30.0]
-    assert reacher_dip.drawdown(np.array([-60.0, -50, -65, -55, -40, -48])) == 15.0  # from -50 down to -65
-    assert reacher_dip.drawdown(np.array([-60.0, -50, -40])) == 0.0
+    assert plot.drawdown(np.array([-60.0, -50, -65, -55, -40, -48])) == 15.0  # from -50 down to -65
+    assert plot.drawdown(np.array([-60.0, -50, -40])) == 0.0
 
 
 @pytest.mark.xdist_group("local_results")  # one worker sweeps it once
