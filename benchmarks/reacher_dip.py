@@ -20,7 +20,10 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from plot import STEP_DIP as DIP, STEP_UPDATES as UPDATES, early_drawdown, fisher, load, poi  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from analysis.rules import STEP_DIP as DIP, STEP_UPDATES as UPDATES  # noqa: E402
+from analysis.runs import early_drawdown, load  # noqa: E402
+from analysis.stats import fisher, poi  # noqa: E402
 
 VARIANTS = ("ppo", "hjbppo", "sb3-ppo")
 
