@@ -41,6 +41,28 @@ def read_csv(path):
         return list(csv.DictReader(f))
 
 
+F32_ULP = float(np.finfo(np.float32).eps)  # 1.19e-7: the spacing of float32 numbers at 1
+
+
+def assert_close_in_ulps(actual, expected, ulps, what="", scale=None):
+    """Two float32 computations of one quantity agree within `ulps` float32 ulps at the scale of what they compare:
+    its largest magnitude, or `scale` (a network's weights: the largest of its parameters, since each update moves
+    every parameter by rounding errors of the same absolute size, small ones too). Another CPU's kernels round each
+    float32 operation differently, by up to an ulp of its result, and the differences add up over the operations
+    between, so a tolerance is a count of ulps at the values' scale; an absolute one fails on values far from 1 (an
+    obs_var of 81.9 is 2 ulps off in its 1e-5ths)."""
+    actual, expected = (np.asarray(torch.as_tensor(v).detach().cpu().double()) for v in (actual, expected))
+    scale = max(float(np.abs(expected).max(initial=0.0)) if scale is None else scale, float(np.finfo(np.float32).tiny))
+    if os.environ.get("ULPS_REPORT"):
+        print(f"ULPS {what}: {float(np.abs(actual - expected).max(initial=0.0)) / (F32_ULP * scale):.1f} of {ulps}")
+    np.testing.assert_allclose(actual, expected, rtol=0, atol=ulps * F32_ULP * scale, err_msg=what)
+
+
+def network_scale(state):
+    """The largest magnitude among a state dict's network parameters (the obs_ moments are data, not weights)."""
+    return max(float(v.abs().max()) for k, v in state.items() if not k.startswith("obs_") and v.is_floating_point())
+
+
 def progress_without_timing(run_dir):
     """progress.csv rows less the wall-clock columns, which are the only ones a rerun may change."""
     return [{k: v for k, v in row.items() if k not in hjbppo.TIMING_COLUMNS}
@@ -514,7 +536,7 @@ def test_collect_rollout_is_a_plain_loop_of_gymnasium_steps():
         np.testing.assert_array_equal(rollout["obs"][t], obs)
         with torch.no_grad():
             action = (agent.mean(torch.from_numpy(obs)) + agent.actor_logstd.exp() * eps[t]).numpy()
-        np.testing.assert_allclose(rollout["actions"][t], action, rtol=1e-5, atol=1e-6)
+        assert_close_in_ulps(rollout["actions"][t], action, 64, "actions")  # numpy's and torch's kernels: ~4 ulps
         steps = [r.step(np.clip(rollout["actions"][t, i], -1, 1)) for i, r in enumerate(refs)]
         np.testing.assert_array_equal(rollout["next_obs"][t], np.stack([s[0] for s in steps]).astype(np.float32))
         np.testing.assert_array_equal(rollout["rewards"][t], np.array([s[1] for s in steps], np.float32))
@@ -1386,13 +1408,13 @@ def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
     np.testing.assert_array_equal(sb3["episode_starts"][1:], trunc[:-1])
     np.testing.assert_array_equal(rollout["actions"][:, 0], sb3["actions"])
     # hjbppo stores observations as float32, SB3 as float64; both networks see float32
-    np.testing.assert_allclose(rollout["obs"][:, 0], sb3["observations"], rtol=6e-8, atol=0)
+    assert_close_in_ulps(rollout["obs"][:, 0], sb3["observations"], 1, "observations")  # one rounding to float32
     # SB3 folds the truncation bootstrap into the reward (R + gamma V(final obs)); hjbppo keeps it in GAE's delta
     bootstrap = np.where(trunc, args.gamma * v_final, 0.0)
-    np.testing.assert_allclose(rollout["rewards"][:, 0] + bootstrap, sb3["rewards"], rtol=0, atol=5e-7)
-    for ours, theirs, atol in (("values", "values", 2e-6), ("logprobs", "log_probs", 2e-6),
-                               ("advantages", "advantages", 1e-5), ("returns", "returns", 1e-5)):
-        np.testing.assert_allclose(batch[ours].numpy(), sb3[theirs], rtol=0, atol=atol, err_msg=ours)
+    assert_close_in_ulps(rollout["rewards"][:, 0] + bootstrap, sb3["rewards"], 4, "rewards")  # float32 sums
+    for ours, theirs in (("values", "values"), ("logprobs", "log_probs"), ("advantages", "advantages"),
+                         ("returns", "returns")):
+        assert_close_in_ulps(batch[ours], sb3[theirs], 32, ours)  # the networks' and GAE's float32 sums: ~2 ulps
     pairs = [(agent.actor_logstd, policy.log_std, initial["actor_logstd"])]
     for name, theirs in sb3_linears(policy).items():
         ours = getattr(agent, name)
@@ -1401,9 +1423,9 @@ def test_one_iteration_equals_stable_baselines3_ppo(monkeypatch):
                       (layer.bias, source.bias, initial[f"{name}.{2 * i}.bias"])]
     for ours, theirs, before in pairs:  # the update moved every tensor, and both programs moved it alike
         assert (ours - before).abs().max() > 1e-4
-        torch.testing.assert_close(ours, theirs, rtol=0, atol=5e-7)
-    np.testing.assert_allclose(fast_mean(agent)(rollout["obs"][:, 0]), agent.mean(torch.from_numpy(
-        rollout["obs"][:, 0])).detach().numpy(), rtol=0, atol=1e-6)  # the numpy actor: rounding apart, the same
+        assert_close_in_ulps(ours, theirs, 32, "weights", scale=network_scale(agent.state_dict()))  # ~2 ulps
+    assert_close_in_ulps(fast_mean(agent)(rollout["obs"][:, 0]), agent.mean(torch.from_numpy(
+        rollout["obs"][:, 0])), 64, "numpy actor")  # the numpy actor: rounding apart, the same
 
 
 def test_initial_networks_are_drawn_as_stable_baselines3_draws_them():
@@ -1431,7 +1453,7 @@ def test_four_training_iterations_equal_stable_baselines3_learn(tmp_path, monkey
     on across rollouts, the env's seeding, the rollout-end bootstrap). hjbppo's whole train() loop, numpy actor
     included, against SB3's learn() for 4 iterations of Reacher-v4 (smooth dynamics, so rounding stays small), fed
     the same initial weights, noise and minibatch orders. Resetting Adam or the envs each iteration moves the
-    weights by > 0.1 and episode returns by > 1 here; the two programs agree to ~1e-6 and ~1e-4."""
+    weights by > 0.1 and episode returns by > 1 here; the two programs agree to a few hundred float32 ulps."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.distributions import DiagGaussianDistribution
     from stable_baselines3.common.env_util import make_vec_env
@@ -1468,11 +1490,13 @@ def test_four_training_iterations_equal_stable_baselines3_learn(tmp_path, monkey
         f.readline()  # the Monitor's JSON header
         theirs = [float(r["r"]) for r in csv.DictReader(f)]
     assert len(ours) == len(theirs) == 2048 * iterations // 50
-    np.testing.assert_allclose(ours, theirs, rtol=0, atol=2e-3)
+    # 4 iterations: rounding differences feed back through the actions (here ~60 ulps of the returns' scale and
+    # ~300 of the weights'); resetting Adam or the envs moves them by 10^4-10^6 ulps
+    assert_close_in_ulps(ours, theirs, 1000, "episode returns")
     final = torch.load(os.path.join(run_dir, "model.pt"), weights_only=True)["agent"]
     for key, theirs in pairs:
         assert (final[key] - drawn["initial"][key]).abs().max() > 1e-3, key
-        torch.testing.assert_close(final[key], theirs.detach(), rtol=0, atol=5e-5, msg=key)
+        assert_close_in_ulps(final[key], theirs, 4000, key, scale=network_scale(final))
 
 
 # ----------------------------------------------------------------------------- videos, W&B, v5

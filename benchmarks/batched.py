@@ -52,9 +52,9 @@ def fail(message, code=2):
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], add_help=False, allow_abbrev=False)
-    p.add_argument("--seeds", type=int, nargs="+", required=True, help="one agent per seed, trained together")
-    p.add_argument("--run-dir", required=True, help="the batch directory: DIR/seed<k>/ per seed, and the batch's "
-                   "checkpoint DIR/checkpoint_seeds<k1-k2-...>.pt")
+    p.add_argument("--seeds", type=int, nargs="+", help="one agent per seed, trained together (required)")
+    p.add_argument("--run-dir", help="the batch directory: DIR/seed<k>/ per seed, and the batch's checkpoint "
+                   "DIR/checkpoint_seeds<k1-k2-...>.pt (required)")
     p.add_argument("-h", "--help", action="store_true")
     ours, rest = p.parse_known_args(argv)
     if ours.help:
@@ -62,6 +62,8 @@ def parse_args(argv=None):
         print("\nAny other flag is hjbppo.py's (python hjbppo.py --help), except "
               + ", ".join("--" + f.replace("_", "-") for f in UNSUPPORTED) + ".")
         raise SystemExit(0)
+    if ours.seeds is None or ours.run_dir is None:  # checked after --help, which needs neither
+        fail("give --seeds K1 K2 ... and --run-dir DIR (python benchmarks/batched.py --help)")
     if len(set(ours.seeds)) != len(ours.seeds):
         fail(f"--seeds {' '.join(map(str, ours.seeds))} repeats a seed; list each once")
     if "--track" in rest:  # W&B's sync_tensorboard mirrors one TensorBoard writer per process; a batch has K

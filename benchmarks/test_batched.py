@@ -1,5 +1,6 @@
 """benchmarks/batched.py: seed k of a batch is `hjbppo.py --seed k`, field by field, and the batch resumes and fails
-as hjbppo.py does. Tolerances are the measured float-rounding differences of the batched kernels, with headroom."""
+as hjbppo.py does. Tolerances count float32 ulps at the compared values' scale (test_hjbppo.assert_close_in_ulps):
+the batched kernels round differently, by a few ulps over two iterations; the bounds leave a factor of 10."""
 import csv
 import json
 import os
@@ -17,7 +18,8 @@ sys.path.insert(0, HERE)
 sys.path.insert(0, ROOT)
 import batched  # noqa: E402
 import hjbppo  # noqa: E402
-from test_hjbppo import assert_same_run, vector_envs  # noqa: E402
+from test_hjbppo import assert_close_in_ulps, assert_same_run, vector_envs  # noqa: E402
+from test_hjbppo import network_scale as hjbppo_scale  # noqa: E402
 
 TIMING = {"sps", "rollout_s", "update_s"}
 # batched.py silences torch's note on its gradient views at import; pytest restores the filters after collection
@@ -64,7 +66,8 @@ def test_batch_logs_equal_separate_hjbppo_runs_on_reacher(tmp_path, flags, seeds
         assert_logs_close(ep_ours, ep_theirs, rtol=1e-3)
         mine, ref_model = (torch.load(d / "model.pt", weights_only=True)["agent"] for d in (ours, theirs))
         for name, value in ref_model.items():
-            assert torch.allclose(mine[name], value, rtol=0, atol=1e-5), name
+            scale = None if name.startswith("obs_") else hjbppo_scale(ref_model)
+            assert_close_in_ulps(mine[name], value, 64, name, scale=scale)  # two iterations: up to ~6 ulps
         if "--norm-obs" in flags:  # the moments moved, over both rollouts (2048 observations)
             assert mine["obs_count"] == ref_model["obs_count"] == 2048 and not torch.all(mine["obs_var"] == 1)
         config = json.loads((ours / "config.json").read_text())
@@ -125,14 +128,15 @@ def test_batched_iterations_equal_hjbppo_field_by_field_on_halfcheetah():
         batch = batched.compute_advantages(stacked, rollout, args)
         losses, _ = batched.update_networks(stacked, optimizer, batch, perms, args)
         for k, ref in enumerate(refs):
-            for key, atol in (("values", 1e-5), ("logprobs", 1e-5), ("advantages", 1e-4), ("returns", 1e-4)):
-                np.testing.assert_allclose(batch[key][k].numpy(), ref["batch"][key].numpy(), rtol=1e-5, atol=atol,
-                                           err_msg=f"iteration {iteration} seed {seeds[k]} {key}")
+            for key in ("values", "logprobs", "advantages", "returns"):
+                assert_close_in_ulps(batch[key][k], ref["batch"][key], 32,
+                                     f"iteration {iteration} seed {seeds[k]} {key}")
             for key, value in ref["losses"].items():
                 assert losses[key][k] == pytest.approx(value, rel=1e-4), (iteration, seeds[k], key)
             unstacked = stacked.unstack(k, ref["agent"]).state_dict()
             for name, value in ref["agent"].state_dict().items():
-                assert torch.allclose(unstacked[name], value, rtol=0, atol=2e-6), (iteration, seeds[k], name)
+                assert_close_in_ulps(unstacked[name], value, 64, f"iteration {iteration} seed {seeds[k]} {name}",
+                                     scale=None if name.startswith("obs_") else hjbppo_scale(ref["agent"].state_dict()))
     for name, value in refs[0]["agent"].state_dict().items():  # the comparison is not of untouched weights
         assert name.startswith("obs_") or (value - initial[name]).abs().max() > 1e-4, name
 
@@ -197,6 +201,16 @@ def test_batch_model_evaluates_with_hjbppo_eval(tmp_path):
 def test_bad_input_one_line_error_exit_2(tmp_path, argv, message):
     proc = run(os.path.join(HERE, "batched.py"), *argv, "--run-dir", str(tmp_path / "b"))
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and message in proc.stderr, proc.stderr
+    assert not (tmp_path / "b").exists()
+
+
+def test_help_needs_no_seeds_and_a_missing_seeds_or_run_dir_is_one_line(tmp_path):
+    shown = run(os.path.join(HERE, "batched.py"), "--help")
+    assert shown.returncode == 0 and "--seeds" in shown.stdout and "hjbppo.py's" in shown.stdout, shown.stderr
+    for argv in (["--seeds", "1"], ["--run-dir", str(tmp_path / "b")]):
+        proc = run(os.path.join(HERE, "batched.py"), *argv)
+        assert proc.returncode == 2 and proc.stderr == "batched.py: error: give --seeds K1 K2 ... and --run-dir DIR " \
+            "(python benchmarks/batched.py --help)\n", proc.stderr
     assert not (tmp_path / "b").exists()
 
 

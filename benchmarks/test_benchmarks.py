@@ -89,9 +89,23 @@ def kill_tree(pid):
         os.kill(p, signal.SIGKILL)
 
 
+def trainer_of(sweep_pid, run_dir):
+    """The pid of the sweep's job that trains run_dir: the descendant whose command line names it (hjbppo.py and
+    sb3_ppo.py its directory, batched.py its cell's)."""
+    tree = [sweep_pid]
+    for p in tree:
+        tree += children(p)
+    for p in tree[1:]:
+        with contextlib.suppress(OSError):
+            with open(f"/proc/{p}/cmdline") as f:
+                if {str(run_dir), str(run_dir.parent)} & set(f.read().split("\0")):
+                    return p
+    raise AssertionError(f"no job of the sweep trains {run_dir}")
+
+
 def killed_then_rerun(tmp_path, variants, **extra):
-    """Start a sweep of `variants` on Reacher-v4 (6 updates, a checkpoint every 2), SIGKILL it and its runs once each
-    has logged 4 updates, rerun it; each run's config.json records its resume (exact, but for SB3's fresh
+    """Start a sweep of `variants` on Reacher-v4 (6 updates, a checkpoint every 2), hold each run (SIGSTOP) as soon as
+    it has logged 4 updates, SIGKILL the sweep and its runs, rerun it; each run's config.json records its resume (exact, but for SB3's fresh
     episodes). Returns the progress.csv paths."""
     argv = ["--tasks", "Reacher-v4", "--variants", *variants, "--sb3-tasks", "Reacher-v4", "--seeds", "1",
             "--lambda-tasks", "--arms", "--total-timesteps", "12288", "--checkpoint-every", "2", "--results", str(tmp_path),
@@ -99,8 +113,12 @@ def killed_then_rerun(tmp_path, variants, **extra):
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "replicate.py"), *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     progress = [tmp_path / "Reacher-v4" / v / "seed1" / "progress.csv" for v in variants]
-    deadline = time.time() + 300
-    while time.time() < deadline and not all(p.exists() and len(p.read_text().splitlines()) > 4 for p in progress):
+    deadline, frozen = time.time() + 300, set()
+    while time.time() < deadline and len(frozen) < len(progress):  # each run, once it has logged 4 of its 6 updates
+        for p in set(progress) - frozen:
+            if p.exists() and len(p.read_text().splitlines()) > 4:
+                os.kill(trainer_of(proc.pid, p.parent), signal.SIGSTOP)  # held there, however fast the others go
+                frozen.add(p)
         time.sleep(0.05)
     kill_tree(proc.pid)  # the sweep and its runs, at once, as a machine going away would
     proc.wait()
