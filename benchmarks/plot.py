@@ -24,7 +24,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
 from analysis import arms, figures, report, runs, stats  # noqa: E402
-from analysis.rules import PILOT_SEEDS, PILOT_VARIANTS, STEP_SEEDS, STEP_VARIANTS  # noqa: E402
+from analysis.rules import DIP_VARIANTS, PILOT_SEEDS, PILOT_VARIANTS, STEP_SEEDS, STEP_VARIANTS  # noqa: E402
 
 
 def load_tables(results):
@@ -36,7 +36,7 @@ def load_tables(results):
     pilot, pilot_missing = runs.load_step(results, "reacher-step-pilot", PILOT_VARIANTS, PILOT_SEEDS)
     step, step_missing = runs.load_step(results, "reacher-step", STEP_VARIANTS, STEP_SEEDS)
     dip, _ = runs.load_cells(results, [(("Reacher-v4", v), os.path.join(results, "reacher-dip", "Reacher-v4", v))
-                                       for v in ("ppo", "hjbppo", "sb3-ppo")], [])
+                                       for v in DIP_VARIANTS], [])
 
     def scored(table):
         return {k: [runs.scores(r) for r in v] for k, v in table.items()}
@@ -55,6 +55,7 @@ def summary(t):
     (study, missing), (sweep, sweep_missing), (apart, apart_missing) = t["study"], t["sweep"], t["apart"]
     lines = (report.study_section(study, missing) + report.lambda_section(study, sweep, sweep_missing)
              + arms.clip_apart_section(study, apart, apart_missing) + arms.fresh_section(*t["fresh"])
+             + arms.dip_test_section(study, t["dip"])
              + arms.step_section(*t["pilot"], *t["step"]) + arms.early_dip_section(study, apart, t["dip"]))
     return "\n".join(lines) + "\n"
 

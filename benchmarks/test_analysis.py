@@ -131,7 +131,8 @@ def test_clip_apart_deficit_and_mechanism_by_hand(monkeypatch):
         return trim_mean([(g["final"] - init[t]) / (ppo[t] - init[t]) for t in TASKS for g in arm[t, v]], 0.25)
     for x in ("hjbppo", "hjbppo-consistent"):
         d_joint, d_apart = iqm(joint, "ppo") - iqm(joint, x), iqm(apart, "ppo") - iqm(apart, x)
-        row = re.search(rf"\n\| {x} \| ([-\d.]+) \[.*?\] \| ([-\d.]+) \[.*?\] \| ([-\d.]+) \[.*?\] \| ([-\d.]+) \[", out)
+        cell = r"([-\d.]+) \[.*?\]"
+        row = re.search(rf"\n\| {x} \| {cell} \| {cell} \| {cell} \| ([-\d.]+) \[", out)
         assert [float(g) for g in row.groups()] == pytest.approx(
             [d_joint, d_apart, d_joint - d_apart, (d_joint - d_apart) / d_joint], abs=6e-4)
     cells = []  # (task, return, KL ratio, EV gap, entropy gaps) per (task, form) of the joint clip, by a slow loop
@@ -155,7 +156,8 @@ def test_clip_apart_deficit_and_mechanism_by_hand(monkeypatch):
                                                                  spearmanr(ret, ent_late)[0]], abs=6e-3)
     first = re.search(r"\| HalfCheetah-v4 \| hjbppo \| ([-\d.]+) \| ([-\d.]+) \| [-\d.]+ \| [-\d.]+ \|\n", out)
     assert [float(g) for g in first.groups()] == pytest.approx([ent_final[0], ent_late[0]], abs=6e-3)
-    assert re.search(r"\| Hopper-v4 \| final \| ppo-apart > ppo-joint \| [\d.]+ \[[\d.]+, [\d.]+\] \| apart higher", out)
+    assert re.search(r"\| Hopper-v4 \| final \| ppo-apart > ppo-joint \| [\d.]+ \[[\d.]+, [\d.]+\] \| apart higher",
+                     out)
     assert "| hjbppo-consistent-apart > hjbppo-consistent-joint | final |" in out  # across tasks, each variant
 
 
@@ -247,7 +249,8 @@ def test_early_dip_rule_is_the_absolute_one_on_reacher_and_scales_with_the_range
 
 def test_the_forest_figure_plots_summary_mds_verdict_numbers():
     """The README's figure, drawn from the committed summary.md: every plotted point and CI is the P(X > PPO) [CI] of
-    that task, form and clip in summary.md's tables (read here cell by cell), 40 of them."""
+    that task, form and clip in summary.md's tables (read here cell by cell), 40 of them, and the 4 across-task P
+    on final return."""
     text = open(os.path.join(os.path.dirname(HERE), "results", "summary.md")).read()
     expected = {}
     for line in text.splitlines():
@@ -258,6 +261,14 @@ def test_the_forest_figure_plots_summary_mds_verdict_numbers():
                 if cells[col].endswith("ppo-apart") == (clip == "apart") and cells[0] in TASKS:
                     p, lo, hi = map(float, re.findall(r"[\d.]+", cells[col + 1]))
                     expected[cells[0], figures.FOREST[form, clip]] = (p, lo, hi)
+        across = {"joint": (0, 3, 4), "apart": (0, 1, 2)}  # (comparison, metric, P) columns of the two tables
+        for clip, (c, m, v) in across.items():
+            if len(cells) > v and cells[m] == "final" and re.fullmatch(
+                    r"(hjbppo|hjbppo-consistent) vs ppo" if clip == "joint" else
+                    r"(hjbppo|hjbppo-consistent)-apart > ppo-apart", cells[c]):
+                form = re.split(r" vs | > |-apart", cells[c])[0]
+                expected["across tasks", figures.FOREST[form, clip]] = tuple(map(float, re.findall(r"[\d.]+",
+                                                                                                  cells[v])))
     ax = figures.forest_figure(text).axes[0]
     tasks = [label.get_text().split(" (")[0] for label in ax.get_yticklabels()]
     plotted = {}
@@ -265,7 +276,7 @@ def test_the_forest_figure_plots_summary_mds_verdict_numbers():
         line, _, (bars,) = container.lines
         for x, y, segment in zip(line.get_xdata(), line.get_ydata(), bars.get_segments()):
             plotted[tasks[round(y)], container.get_label()] = (x, segment[0][0], segment[1][0])
-    assert len(expected) == 40 and plotted.keys() == expected.keys()
+    assert len(expected) == 44 and plotted.keys() == expected.keys()
     for key, values in expected.items():
         assert plotted[key] == pytest.approx(values, abs=1e-9), key
 
@@ -334,8 +345,8 @@ def test_the_vectorised_bootstrap_is_rliables_loop_on_every_verdict_tables_stati
     cases = [  # (what, scores, rliable's statistic, ours)
         ("per-task P, study", (col(study["Hopper-v4", "hjbppo"], "final"), col(study["Hopper-v4", "ppo"], "final")),
          poi, stats.probability_of_improvement),
-        ("stability, negated", (-col(study["Reacher-v4", "hjbppo"], "spread"), -col(study["Reacher-v4", "ppo"], "spread")),
-         poi, stats.probability_of_improvement),
+        ("stability, negated", (-col(study["Reacher-v4", "hjbppo"], "spread"),
+                                -col(study["Reacher-v4", "ppo"], "spread")), poi, stats.probability_of_improvement),
         ("across tasks", (matrix(study, "hjbppo"), matrix(study, "ppo")), poi, stats.probability_of_improvement),
         ("clip apart against joint", (matrix(apart, "hjbppo", "auc"), matrix(study, "hjbppo", "auc")), poi,
          stats.probability_of_improvement),
@@ -373,3 +384,26 @@ def test_summary_md_is_what_the_committed_runs_give(committed):
 
     with open(os.path.join(RESULTS, "summary.md")) as f:
         assert plot.summary(committed) == f.read()
+
+
+def test_dip_test_counts_each_seed_once_when_pooled(monkeypatch):
+    """Hand-made drawdowns: ppo dips on even seeds, sb3-ppo on seeds above 20, hjbppo never. The test's rows count
+    seeds 8-27 and 11-27; the pooled row takes the study's seeds 1-7 and the test's 8-27, each once (the study's
+    runs at seeds 8-10 do not count again; the consistent form, not in the test, is the study's seeds 1-10); Fisher's p
+    is scipy's."""
+    from scipy.stats import fisher_exact
+    monkeypatch.setattr(stats, "REPS", 50)
+    fall = {"ppo": lambda s: 9.0 if s % 2 == 0 else 1.0, "hjbppo": lambda s: 1.0,
+            "sb3-ppo": lambda s: 9.0 if s > 20 else 1.0, "hjbppo-consistent": lambda s: 1.0}
+    study = {("Reacher-v4", v): [{"seed": s, "early": fall[v](s) + 100 * (s > 7)} for s in range(1, 11)]
+             for v in fall}  # at seeds 8-10 the study's runs would all dip: they must not be counted
+    dip = {("Reacher-v4", v): [{"seed": s, "early": fall[v](s)} for s in rules.DIP_SEEDS] for v in rules.DIP_VARIANTS}
+    out = "\n".join(arms.dip_test_section(study, dip))
+    rows = {tuple(c.strip() for c in line.split("|")[1:3]): [c.strip() for c in line.split("|")[3:-1]]
+            for line in out.splitlines() if re.match(r"\| \d+-\d+ \|", line)}
+    assert rows["8-27", "ppo"][0] == "10 of 20" and rows["11-27", "ppo"][0] == "8 of 17"  # even seeds 12..26
+    assert rows["8-27", "sb3-ppo"][0] == "7 of 20" and rows["8-27", "hjbppo"][0] == "0 of 20"
+    assert rows["8-27", "sb3-ppo"][2] == f"{fisher_exact([[7, 13], [10, 10]])[1]:.2g}"
+    assert rows["1-10", "ppo"][0] == "6 of 10"  # the study's own rows: seeds 2, 4, 6 and all of 8-10
+    pooled = dict(re.findall(r"\| ([\w-]+) \| 1-\d+ \| (\d+ of \d+) \|", out))
+    assert pooled == {"ppo": "13 of 27", "hjbppo": "0 of 27", "sb3-ppo": "7 of 27", "hjbppo-consistent": "3 of 10"}

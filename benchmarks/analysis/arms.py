@@ -6,7 +6,8 @@ import numpy as np
 from replicate import TASKS, VARIANTS
 
 from .report import means_table, missing_line
-from .rules import (ANCHOR, APART_RULES, CLAIMS, DETECTABLE_NOTE, EARLY_DIP_RULE, ENTROPY_NOTE, FRESH_RULES,
+from .rules import (ANCHOR, APART_RULES, CLAIMS, DETECTABLE_NOTE, DIP_OVERLAP, DIP_RULE, DIP_SEEDS, DIP_VARIANTS,
+                    EARLY_DIP_RULE, ENTROPY_NOTE, FRESH_RULES,
                     FRESH_SEEDS, MECHANISM_SENSITIVITY, PILOT_SEEDS, SENSITIVITY_DROP, STEP_ARMS, STEP_DIP,
                     STEP_RULES, STEP_SEEDS, STEP_UPDATES, verdict)
 from .runs import arm_step_and_dips, normaliser, score_matrix
@@ -148,6 +149,41 @@ def fresh_section(fresh, missing):
                 f"{m[0]:.1f} [{ci[0][0]:.1f}, {ci[1][0]:.1f}]" for m, ci in means) +
                 f" | {p:.2f} [{lo:.2f}, {hi:.2f}] | {verdict(lo, hi, n, names=ANCHOR, planned=len(FRESH_SEEDS))} |")
     return out + missing_line("fresh-seed runs", missing)
+
+
+def dip_test_section(study, dip):
+    """The Reacher dip test: its rule, the seeds it shares with the study, and per variant the dips, Fisher's test
+    and P(drawdown > PPO's), on the study's seeds 1-10, on seeds 8-27 and on 11-27; then pooled over seeds 1-27,
+    each seed once. study, dip: scored runs (their "early" score is the dip test's drawdown)."""
+    out = ["", "## The Reacher dip test on seeds 8-27", "", DIP_RULE, "", DIP_OVERLAP]
+    falls = {v: {g["seed"]: g["early"] for g in dip.get(("Reacher-v4", v), [])} for v in DIP_VARIANTS}
+    if not all(set(falls[v]) == set(DIP_SEEDS) for v in DIP_VARIANTS):
+        return out + ["", "(the dip test's runs have not all finished yet)"]
+    out += ["", "The study's runs at seeds 1-10 (their first 40 updates) by the same rule, then the test:", "",
+            "| seeds | variant | dips | median drawdown | Fisher p vs ppo | P(drawdown > ppo's) [95% CI] |",
+            "|---|---|---|---|---|---|"]
+    ours = {v: {g["seed"]: g["early"] for g in study.get(("Reacher-v4", v), [])} for v in DIP_VARIANTS}
+    for seeds, source in ((tuple(sorted(ours["ppo"])), ours), (DIP_SEEDS, falls),
+                          (tuple(s for s in DIP_SEEDS if s > 10), falls)):
+        if not all(set(seeds) <= set(source[v]) for v in DIP_VARIANTS):
+            continue
+        x = {v: np.array([source[v][s] for s in seeds]) for v in DIP_VARIANTS}
+        n, ppo_dips = len(seeds), int((x["ppo"] > STEP_DIP).sum())
+        for v in DIP_VARIANTS:
+            dips, cells = int((x[v] > STEP_DIP).sum()), ["", ""]
+            if v != "ppo":
+                p, (lo, hi) = poi(x[v][:, None], x["ppo"][:, None])
+                cells = [f"{fisher(dips, ppo_dips, n, n):.2g}", f"{p:.2f} [{lo:.2f}, {hi:.2f}]"]
+            out.append(f"| {seeds[0]}-{seeds[-1]} | {v} | {dips} of {n} | {np.median(x[v]):.1f} | " + " | ".join(cells)
+                       + " |")
+    pooled = {v: {**{g["seed"]: g["early"] for g in study.get(("Reacher-v4", v), []) if g["seed"] < DIP_SEEDS[0]},
+                  **falls.get(v, {})} for v in (*DIP_VARIANTS, "hjbppo-consistent")}
+    pooled["hjbppo-consistent"] = {g["seed"]: g["early"] for g in study.get(("Reacher-v4", "hjbppo-consistent"), [])}
+    out += ["", "Pooled, each seed once:", "", "| variant | seeds | dips |", "|---|---|---|"]
+    for v, f in pooled.items():
+        if f:
+            out.append(f"| {v} | {min(f)}-{max(f)} | {sum(d > STEP_DIP for d in f.values())} of {len(f)} |")
+    return out
 
 
 def step_pilot_table(s, missing):

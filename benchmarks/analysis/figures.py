@@ -84,11 +84,13 @@ def clip_apart_figure(joint, apart, tasks, ylabel):
 
 FOREST = {("hjbppo", "joint"): "eq. (6), clip joint", ("hjbppo-consistent", "joint"): "consistent, clip joint",
           ("hjbppo", "apart"): "eq. (6), clip apart", ("hjbppo-consistent", "apart"): "consistent, clip apart"}
+ACROSS = "across tasks"  # the forest's last row: P averaged over the ten tasks, on final return
 
 
 def forest_rows(summary):
     """From summary.md's text, per (task, form, clip): P(X > PPO) [CI] on the task's claim metric, PPO with the same
-    clip: the study's verdict table (joint) and the clip-apart one (apart)."""
+    clip: the study's verdict table (joint) and the clip-apart one (apart); and across the tasks (ACROSS), on final
+    return, from the two across-task tables."""
     rows, metric = {}, r"(final|auc)"
     num = r"([\d.]+) \[([\d.]+), ([\d.]+)\]"
     for line in summary.splitlines():
@@ -97,14 +99,19 @@ def forest_rows(summary):
         elif m := re.match(rf"\| ([\w-]+) \| {metric} \| (hjbppo|hjbppo-consistent)-apart > ppo-apart \| {num} \|",
                            line):
             rows[m[1], m[3], "apart"] = tuple(map(float, m.groups()[3:]))
+        elif m := re.match(rf"\| (hjbppo|hjbppo-consistent) vs ppo \| \d+ \| \d+ \| final \| {num} \|", line):
+            rows[ACROSS, m[1], "joint"] = tuple(map(float, m.groups()[1:]))
+        elif m := re.match(rf"\| (hjbppo|hjbppo-consistent)-apart > ppo-apart \| final \| {num} \|", line):
+            rows[ACROSS, m[1], "apart"] = tuple(map(float, m.groups()[1:]))
     return rows
 
 
 def forest_figure(summary):
     """The verdict at a glance: per task, P(HJBPPO > PPO) with its 95% CI on the claim's metric, both forms, the
-    clip joint and apart, as summary.md has them; below 0.5 HJBPPO is behind."""
+    clip joint and apart, and the same across the tasks on final return, as summary.md has them; below 0.5 HJBPPO
+    is behind."""
     rows = forest_rows(summary)
-    tasks = [t for t in TASKS if any(k[0] == t for k in rows)]
+    tasks = [t for t in (*TASKS, ACROSS) if any(k[0] == t for k in rows)]
     fig, ax = plt.subplots(figsize=(7.5, 0.55 * len(tasks) + 1.2))
     for i, ((form, clip), label) in enumerate(FOREST.items()):
         pts = [(tasks.index(t), p, lo, hi) for (t, f, c), (p, lo, hi) in rows.items() if (f, c) == (form, clip)]
@@ -114,7 +121,9 @@ def forest_figure(summary):
                         capsize=2, color=STYLE[form]["color"], mfc=STYLE[form]["color"] if clip == "joint" else "white",
                         label=label)
     ax.axvline(0.5, color="k", lw=0.8, ls="--")
-    ax.set_yticks(range(len(tasks)), [f"{t} ({CLAIMS[t][1]})" for t in tasks], fontsize=8)
+    if ACROSS in tasks:
+        ax.axhline(tasks.index(ACROSS) - 0.5, color="grey", lw=0.5)
+    ax.set_yticks(range(len(tasks)), [f"{t} ({CLAIMS[t][1] if t in CLAIMS else 'final'})" for t in tasks], fontsize=8)
     ax.invert_yaxis()
     ax.set(xlim=(-0.02, 1.02), xlabel="P(HJBPPO > PPO), 95% CI (PPO with the same clip; 10 seeds each)")
     ax.legend(fontsize=7, loc="lower right", ncol=2)

@@ -36,7 +36,8 @@ DETECTABLE_NOTE = (
     "*Detectable effect*: the smallest |P(X > Y) - 0.5| that the comparison detects at 80% power with the rule's "
     "two-sided 95% test, (z_0.975 + z_0.8) sd0 in the normal approximation, sd0 the standard deviation of P(X > Y) "
     "over 2000 random relabellings of the comparison's own runs (fixed seed; ties kept). At 10 seeds an arm without "
-    "ties gives 0.37: an inconclusive verdict leaves any P between about 0.13 and 0.87 possible.")
+    "ties it is 0.37: a true P of 0.13 or 0.87, or further from 0.5, gives a verdict 80% of the time. It is the "
+    "design's resolution, not a bound on the effect: what a comparison leaves possible is its own CI.")
 
 
 def verdict_rule(partial):
@@ -100,7 +101,7 @@ APART_RULES = [
 
 SENSITIVITY_DROP = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")  # where explained variance says little
 MECHANISM_SENSITIVITY = (
-    "Sensitivity check (outside rule 4, added after its result): the same test without "
+    "Sensitivity check (outside rule 4, fixed after rule 4's result was known): the same test without "
     f"{' and '.join(SENSITIVITY_DROP)}, where the explained-variance gap is not a measure of the critic's fit: on "
     "InvertedPendulum-v4 every variant's return sits at the ceiling (1000), and on InvertedDoublePendulum-v4 single "
     "updates' explained variance falls to -422, -469 and -1988 (in three PPO runs).")
@@ -119,6 +120,23 @@ FRESH_RULES = (
     "CI lies below 0.5 (SB3 higher) the 10-seed gap holds, and some piece of hjbppo's PPO differs from SB3's in "
     "effect; where it lies above 0.5, hjbppo's PPO is the higher one; where it holds 0.5, the 10-seed gap did not "
     "replicate on fresh seeds.")
+
+
+DIP_SEEDS, DIP_VARIANTS = tuple(range(8, 28)), ("ppo", "hjbppo", "sb3-ppo")
+DIP_RULE = (
+    "Rule (fixed before the runs): on Reacher-v4, seeds 8-27 of `ppo`, `hjbppo` (eq. 6, Table 2's lambda) and "
+    "`sb3-ppo` (benchmarks/sb3_ppo.py), 81,920 steps (40 updates of 2048) each, the study's settings, in "
+    "results/reacher-dip/. A run's curve is the mean return of the episodes that end in each of its first 40 "
+    "updates; its drawdown is the largest fall of that curve below its own running maximum; it dips if the drawdown "
+    "exceeds 5 (on the study's seeds 1-4 the runs that did not dip fell 0.2-1.6, those that did 9-16). Per variant: "
+    "the dips, Fisher's exact test (two-sided) against `ppo`, and P(drawdown > PPO's) with the study's bootstrap. "
+    "Seeds 1-7 (the study's and side runs) raised the question, so they are not in the test.")
+DIP_OVERLAP = (
+    "Seeds 8-10 are also the study's: SB3's runs there are the study's own (the same program and seed, identical "
+    "over these 40 updates), hjbppo's the same seeds trained again by hjbppo.py alone (the study's came from the "
+    "seed-batched engine, another rounding). So each count is also given on seeds 11-27, outside the study's seeds, "
+    "and a pooled count takes each seed once: the study's runs at seeds 1-7 and the dip test's at 8-27 (the "
+    "consistent form, not in the dip test: the study's seeds 1-10).")
 
 
 STEP_SEEDS, PILOT_SEEDS, STEP_UPDATES = tuple(range(41, 71)), tuple(range(101, 111)), 40
