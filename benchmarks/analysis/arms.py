@@ -235,7 +235,13 @@ def step_section(pilot, pilot_missing, s, missing):
                    " | ".join(cells) + f" | {reading} |")
     word = "the step explains it" if all(r == "like HJBPPO" for r in readings) else \
         "not the step" if all(r == "like PPO" for r in readings) else "partly"
-    return out + ["", f"Verdict (rule 5): **{word}**."] + missing_line("step-test runs", missing)
+    tails = {v: float(np.median([g["step_p90"] for g in s[v]])) for v in variants}
+    out += ["", f"Verdict (rule 5): **{word}**.", "",
+            f"The step's tail (descriptive, outside the rules): per arm the median over seeds of each run's 90th "
+            f"percentile of approx_kl over updates 1-{STEP_UPDATES}, beside rule 2's median.", "",
+            "| arm | step (median approx_kl) | 90th percentile | 90th percentile / hjbppo's |", "|---|---|---|---|"]
+    out += [f"| {v} | {steps[v]:.2g} | {tails[v]:.2g} | {tails[v] / tails['hjbppo']:.2f} |" for v in variants]
+    return out + missing_line("step-test runs", missing)
 
 
 def early_dip_section(study, apart, dip):

@@ -113,9 +113,11 @@ def early_drawdown(run):
 
 
 def step_scores(run):
-    """Rule 2's step, rule 4's drawdown, and rule 6's area under the curve and return at the last update."""
+    """Rule 2's step (and, outside the rules, its 90th percentile), rule 4's drawdown, and rule 6's area under the
+    curve and return at the last update."""
     ret = run["progress"]["episodic_return"][:STEP_UPDATES]
-    return {"step": float(np.median(run["progress"]["approx_kl"][:STEP_UPDATES])), "drawdown": early_drawdown(run),
+    kl = run["progress"]["approx_kl"][:STEP_UPDATES]
+    return {"step": float(np.median(kl)), "step_p90": float(np.percentile(kl, 90)), "drawdown": early_drawdown(run),
             "auc": float(np.nanmean(ret)), "last": float(ret[-1]), "seed": run["seed"]}
 
 
