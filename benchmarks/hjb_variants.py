@@ -1,0 +1,63 @@
+"""Research variants of eq. (6)'s HJB term (not the paper's; hjbppo.py keeps eq. 6 as printed).
+
+The simulator's drift: eq. (6) replaces Theorem 1's f(x, u) by the finite difference (x_{t+1} - x_t) / dt. Here f is
+the simulator's own instantaneous d(obs)/dt at (x_t, u_t): MuJoCo's qacc from mj_forward with the control set, on a
+scratch copy of the state (the env's own data, its solver warm start included, is left untouched, so the trajectory
+is the default one bit for bit), then the chain rule through each task's observation as a function of the state
+(Reacher-v4's env computes its fingertip term from the kinematics of the step's last substep but one). The control
+is clipped to the action space, as the env's caller clips it (MuJoCo clamps it to ctrlrange too). Supported:
+Hopper-v4, Walker2d-v4, HalfCheetah-v4, Reacher-v4 and the LQR (benchmarks.lqr); any other env is refused in one
+line.
+"""
+import mujoco
+import numpy as np
+
+SUPPORTED = ("Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Reacher-v4", "benchmarks.lqr:LinearQuadratic-v0")
+VELOCITY_CLIP = {"Hopper-v4": 10.0, "Walker2d-v4": 10.0}  # the observation's clip of qvel (0 derivative where clipped)
+
+
+class UnsupportedEnv(ValueError):
+    pass
+
+
+def check_supported(env_id):
+    """The env ids the drift is defined for; a one-line error for any other."""
+    if env_id not in SUPPORTED:
+        raise UnsupportedEnv(f"the simulator's drift is defined for {', '.join(SUPPORTED)}, not {env_id}")
+
+
+def scratch_data(env):
+    """A second MjData of the env's model, for evaluating f without touching the env's own."""
+    return mujoco.MjData(env.unwrapped.model)
+
+
+def qacc(env, scratch, action):
+    """MuJoCo's instantaneous joint accelerations at the env's current state with ctrl = the clipped action."""
+    model, data = env.unwrapped.model, env.unwrapped.data
+    scratch.qpos[:], scratch.qvel[:], scratch.act[:] = data.qpos, data.qvel, data.act
+    scratch.time = data.time
+    scratch.ctrl[:] = np.clip(action, env.action_space.low, env.action_space.high)
+    mujoco.mj_forward(model, scratch)
+    return scratch.qacc.copy()
+
+
+def drift(env_id, env, scratch, action):
+    """f(x, u) = d(obs)/dt at the env's current state and the action, through the task's observation map."""
+    check_supported(env_id)
+    base = env.unwrapped
+    if env_id.startswith("benchmarks.lqr"):
+        from lqr import A, B, U_MAX  # noqa: E402  (benchmarks/ is on the path where the LQR is)
+        return A @ base.x + B @ np.clip(np.asarray(action, dtype=np.float64), -U_MAX, U_MAX)
+    data, acc = base.data, qacc(env, scratch, action)
+    if env_id == "Reacher-v4":  # [cos q, sin q, target xy, q', fingertip - target]
+        theta, omega = data.qpos[:2], data.qvel[:2]
+        jacs = []
+        for body in ("fingertip", "target"):  # the bodies' frame velocities, from the current state's kinematics
+            jac = np.zeros((3, base.model.nv))
+            mujoco.mj_jacBody(base.model, scratch, jac, None, base.model.body(body).id)
+            jacs.append(jac)
+        return np.concatenate([-np.sin(theta) * omega, np.cos(theta) * omega, data.qvel[2:], acc[:2],
+                               (jacs[0] - jacs[1]) @ data.qvel])
+    clip = VELOCITY_CLIP.get(env_id)  # [qpos[1:], qvel (clipped)]
+    dvel = acc if clip is None else np.where(np.abs(data.qvel) < clip, acc, 0.0)
+    return np.concatenate([data.qvel[1:], dvel])

@@ -1,0 +1,90 @@
+"""The HJB term's research variants (benchmarks/hjb_variants.py) against the simulator itself."""
+import copy
+import os
+import sys
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import hjb_variants  # noqa: E402
+import lqr  # noqa: E402
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*is out of date:DeprecationWarning")
+
+
+def observe(env_id, model, data):
+    """The task's observation as a function of the state (qpos, qvel), kinematics recomputed from it."""
+    mujoco.mj_kinematics(model, data)
+    if env_id == "Reacher-v4":
+        tip, target = (data.xpos[model.body(b).id] for b in ("fingertip", "target"))
+        theta = data.qpos[:2]
+        return np.concatenate([np.cos(theta), np.sin(theta), data.qpos[2:], data.qvel[:2], tip - target])
+    clip = hjb_variants.VELOCITY_CLIP.get(env_id, np.inf)
+    return np.concatenate([data.qpos[1:], np.clip(data.qvel, -clip, clip)])
+
+
+def free_state(env_id, env, rng):
+    """A state with no contact, no joint at a limit and no velocity at its clip: the body lifted clear of the floor,
+    each limited joint inside the middle half of its range, velocities well inside the clip."""
+    model, data = env.unwrapped.model, env.unwrapped.data
+    qpos = env.unwrapped.init_qpos + rng.uniform(-0.3, 0.3, model.nq)
+    if env_id != "Reacher-v4":
+        qpos[1] += 2.0  # rootz: in the air
+    for j in np.flatnonzero(model.jnt_limited):
+        lo, hi = model.jnt_range[j]
+        qpos[model.jnt_qposadr[j]] = rng.uniform(lo + (hi - lo) / 4, hi - (hi - lo) / 4)
+    env.unwrapped.set_state(qpos, rng.uniform(-3, 3, model.nv))
+    mujoco.mj_forward(model, data)
+    assert data.ncon == 0 and all(data.efc_type != mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT)
+    return qpos
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Reacher-v4"])
+def test_the_simulators_drift_is_a_tiny_step_of_the_simulator_through_the_observation(env_id):
+    """On free states f(x, u) equals (obs(x after one MuJoCo step of 1e-6 s) - obs(x)) / 1e-6, the same control,
+    the task's own integrator; and computing it leaves the env's data (its warm start too) as it was."""
+    rng = np.random.default_rng(0)
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    scratch = hjb_variants.scratch_data(env)
+    tiny = copy.copy(env.unwrapped.model)
+    tiny.opt.timestep = 1e-6
+    for _ in range(5):
+        free_state(env_id, env, rng)
+        action = rng.uniform(-1.5, 1.5, env.action_space.shape)  # beyond the range at times: clipped, as the env's
+        before = {k: getattr(env.unwrapped.data, k).copy() for k in ("qpos", "qvel", "qacc_warmstart", "ctrl")}
+        f = hjb_variants.drift(env_id, env, scratch, action)
+        assert all(np.array_equal(getattr(env.unwrapped.data, k), v) for k, v in before.items())
+        probe = mujoco.MjData(tiny)
+        probe.qpos[:], probe.qvel[:] = env.unwrapped.data.qpos, env.unwrapped.data.qvel
+        probe.ctrl[:] = np.clip(action, env.action_space.low, env.action_space.high)
+        x0 = observe(env_id, tiny, probe)
+        mujoco.mj_step(tiny, probe)
+        fd = (observe(env_id, tiny, probe) - x0) / 1e-6
+        np.testing.assert_allclose(f, fd, rtol=0, atol=1e-4 * np.abs(fd).max())  # O(1e-6 s) apart: RK4 ~5e-7
+        assert f.shape == env.observation_space.shape
+
+
+def test_a_clipped_velocity_has_no_derivative_and_other_envs_are_refused():
+    env = gym.make("Hopper-v4")
+    env.reset(seed=0)
+    scratch = hjb_variants.scratch_data(env)
+    qvel = np.zeros(env.unwrapped.model.nv)
+    qvel[3] = 12.0  # past Hopper's clip of 10
+    env.unwrapped.set_state(env.unwrapped.init_qpos, qvel)
+    f = hjb_variants.drift("Hopper-v4", env, scratch, np.zeros(3))
+    assert f[5 + 3] == 0.0 and f[5 + 2] != 0.0  # obs: qpos[1:] (5), then qvel; gravity moves the others
+    with pytest.raises(hjb_variants.UnsupportedEnv, match="not Ant-v4"):
+        hjb_variants.drift("Ant-v4", gym.make("Ant-v4"), None, np.zeros(8))
+
+
+def test_the_lqrs_drift_is_a_x_plus_b_u():
+    env = gym.make("benchmarks.lqr:LinearQuadratic-v0")
+    env.reset(seed=3)
+    u = np.array([5.0])  # beyond U_MAX: clipped
+    want = lqr.A @ env.unwrapped.x + lqr.B @ np.clip(u, -lqr.U_MAX, lqr.U_MAX)
+    assert np.array_equal(hjb_variants.drift("benchmarks.lqr:LinearQuadratic-v0", env, None, u), want)
