@@ -61,3 +61,39 @@ def drift(env_id, env, scratch, action):
     clip = VELOCITY_CLIP.get(env_id)  # [qpos[1:], qvel (clipped)]
     dvel = acc if clip is None else np.where(np.abs(data.qvel) < clip, acc, 0.0)
     return np.concatenate([data.qvel[1:], dvel])
+
+
+def contact_pairs(data):
+    """The set of touching geom pairs in data's last forward pass."""
+    return {tuple(sorted((int(c.geom1), int(c.geom2)))) for c in data.contact[:data.ncon]}
+
+
+def limit_active(data):
+    return bool((data.efc_type[:data.nefc] == mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT).any())
+
+
+def step_is_smooth(env_id, env, scratch, action):
+    """Smooth steps only: whether the step from the env's current state under `action` meets Theorem 1's
+    assumptions, decided before the env takes it, on a replay of its substeps in `scratch` (the env's state and
+    solver warm start copied, so the replay is the env's own step): no contact begins or ends within the step (the
+    touching geom pairs are the same at every substep and at the end), no joint is at a limit, and no velocity is
+    at its observation clip at either end. Every step of the LQR is smooth. Returns (smooth, the replayed qpos)."""
+    check_supported(env_id)
+    if env_id.startswith("benchmarks.lqr"):
+        return True, None
+    base = env.unwrapped
+    model, data = base.model, base.data
+    scratch.qpos[:], scratch.qvel[:], scratch.act[:] = data.qpos, data.qvel, data.act
+    scratch.qacc_warmstart[:], scratch.time = data.qacc_warmstart, data.time
+    scratch.ctrl[:] = np.clip(action, env.action_space.low, env.action_space.high)
+    clip = VELOCITY_CLIP.get(env_id, np.inf)
+    smooth, pairs = bool((np.abs(scratch.qvel) < clip).all()), []
+    for _ in range(base.frame_skip):
+        mujoco.mj_step(model, scratch)  # its forward pass: the contacts and limits at this substep's start
+        pairs.append(contact_pairs(scratch))
+        smooth &= not limit_active(scratch)
+    mujoco.mj_forward(model, scratch)  # the end state's contacts and limits
+    pairs.append(contact_pairs(scratch))
+    smooth &= not limit_active(scratch) and all(p == pairs[0] for p in pairs)
+    smooth &= bool((np.abs(scratch.qvel) < clip).all())
+    return smooth, scratch.qpos.copy()

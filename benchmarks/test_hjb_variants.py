@@ -88,3 +88,56 @@ def test_the_lqrs_drift_is_a_x_plus_b_u():
     u = np.array([5.0])  # beyond U_MAX: clipped
     want = lqr.A @ env.unwrapped.x + lqr.B @ np.clip(u, -lqr.U_MAX, lqr.U_MAX)
     assert np.array_equal(hjb_variants.drift("benchmarks.lqr:LinearQuadratic-v0", env, None, u), want)
+
+
+def hopper_at(env, clearance, vz):
+    """Hopper at rest but for a vertical velocity vz, each joint in the middle of its range (at no limit), its lowest
+    point `clearance` above the floor (found by bisection on the contact test)."""
+    model, data = env.unwrapped.model, env.unwrapped.data
+    qpos, qvel = env.unwrapped.init_qpos.copy(), np.zeros(model.nv)
+    for j in np.flatnonzero(model.jnt_limited):
+        qpos[model.jnt_qposadr[j]] = model.jnt_range[j].mean()
+    touching, clear = -2.0, 2.0  # root height offsets
+    for _ in range(40):
+        env.unwrapped.set_state(qpos + np.eye(model.nq)[1] * (touching + clear) / 2, qvel)
+        mujoco.mj_forward(model, data)
+        touching, clear = ((touching + clear) / 2, clear) if data.ncon else (touching, (touching + clear) / 2)
+    qvel[1] = vz
+    env.unwrapped.set_state(qpos + np.eye(model.nq)[1] * (clear + clearance), qvel)
+    mujoco.mj_forward(model, data)
+
+
+def test_smooth_steps_exclude_a_step_onto_the_floor_and_keep_free_flight():
+    """The rule on hand-made Hopper states, its joints at no limit: falling from 1 cm above the floor at 3 m/s it
+    lands within the step (excluded); 1 m up nothing touches (kept), unless a velocity passes its clip, or a joint
+    sits at its limit; the replay is the env's own step bit for bit."""
+    env = gym.make("Hopper-v4")
+    env.reset(seed=0)
+    scratch = hjb_variants.scratch_data(env)
+    action = np.zeros(3)
+    for clearance, vz, kept in ((0.01, -3.0, False), (1.0, 0.0, True)):
+        hopper_at(env, clearance, vz)
+        smooth, replayed = hjb_variants.step_is_smooth("Hopper-v4", env, scratch, action)
+        touching_before = hjb_variants.contact_pairs(env.unwrapped.data)
+        env.step(action)
+        assert smooth == kept and np.array_equal(replayed, env.unwrapped.data.qpos)
+        mujoco.mj_forward(env.unwrapped.model, env.unwrapped.data)  # the contacts of the state the step ends in
+        assert bool(hjb_variants.contact_pairs(env.unwrapped.data)) != kept and not touching_before  # the landing
+    hopper_at(env, 1.0, 0.0)
+    assert hjb_variants.step_is_smooth("Hopper-v4", env, scratch, action)[0]
+    qvel = env.unwrapped.data.qvel.copy()
+    qvel[3] = 11.0  # past the observation's clip
+    env.unwrapped.set_state(env.unwrapped.data.qpos.copy(), qvel)
+    assert not hjb_variants.step_is_smooth("Hopper-v4", env, scratch, action)[0]
+    hopper_at(env, 1.0, 0.0)
+    qpos = env.unwrapped.data.qpos.copy()
+    qpos[3] = 0.01  # the thigh joint just past the top of its range [-150 deg, 0]: the limit acts
+    env.unwrapped.set_state(qpos, np.zeros(env.unwrapped.model.nv))
+    assert not hjb_variants.step_is_smooth("Hopper-v4", env, scratch, action)[0]
+
+
+def test_every_lqr_step_is_smooth():
+    env = gym.make("benchmarks.lqr:LinearQuadratic-v0")
+    env.reset(seed=1)
+    assert all(hjb_variants.step_is_smooth("benchmarks.lqr:LinearQuadratic-v0", env, None, np.array([u]))[0]
+               for u in np.linspace(-10, 10, 9))
