@@ -97,3 +97,10 @@ def step_is_smooth(env_id, env, scratch, action):
     smooth &= not limit_active(scratch) and all(p == pairs[0] for p in pairs)
     smooth &= bool((np.abs(scratch.qvel) < clip).all())
     return smooth, scratch.qpos.copy()
+
+
+def two_sample_mse_f(res, res_second):
+    """The two-sample residual's MSE_f: mean(res * res'), res and res' the residuals at one state of two independent
+    actions u, u' ~ pi(.|x). Its expectation is (E_u res)^2, the squared residual of the policy's HJB equation, where
+    mean(res^2) adds Var_u res; it can be negative on a minibatch (its gradient is what counts)."""
+    return (res * res_second).mean(-1)

@@ -141,3 +141,38 @@ def test_every_lqr_step_is_smooth():
     env.reset(seed=1)
     assert all(hjb_variants.step_is_smooth("benchmarks.lqr:LinearQuadratic-v0", env, None, np.array([u]))[0]
                for u in np.linspace(-10, 10, 9))
+
+
+def test_two_sample_mse_f_is_the_squared_mean_residual_and_one_sample_adds_its_variance():
+    """On the LQR with a fixed quadratic critic V(x) = -x'Px the residual of eq. (6) (hjbppo.hjb_residual, autograd's
+    grad_x V, both forms) is a quadratic a + b z + c z^2 in the action's noise z, u = mu + sigma z; so E res = a + c
+    and Var res = b^2 + 2 c^2 exactly. Over 400,000 draws, mean(res res') matches (E res)^2 and mean(res^2)
+    (E res)^2 + Var res, within 5 standard errors."""
+    import torch
+
+    sys.path.insert(0, os.path.dirname(HERE))
+    import hjbppo
+
+    p = np.array([[2.0, 0.3], [0.3, 1.0]])
+    x, mu, sigma, gamma = np.array([0.7, -0.4]), -0.8, 0.6, 0.99
+    ad, bd = lqr.zoh()
+    n = 400_000
+    rng = np.random.default_rng(0)
+
+    def residuals(z, form):
+        u = mu + sigma * z
+        obs = torch.tensor(np.tile(x, (len(z), 1)), requires_grad=True)
+        value = -((obs @ torch.tensor(p)) * obs).sum(-1)
+        next_obs = torch.tensor(x @ ad.T + np.outer(u, bd[:, 0]))
+        reward = torch.tensor(-(x @ lqr.Q @ x + lqr.R[0, 0] * u ** 2) * lqr.DT)
+        return hjbppo.hjb_residual(value, obs, next_obs, reward, gamma, lqr.DT)[form].detach().numpy()
+
+    for form in ("paper", "consistent"):
+        r0, r1, r2 = residuals(np.array([-1.0, 0.0, 1.0]), form)  # the quadratic's coefficients, from three points
+        a, b, c = r1, (r2 - r0) / 2, (r2 + r0) / 2 - r1
+        mean, var = a + c, b ** 2 + 2 * c ** 2
+        res, res_second = residuals(rng.standard_normal(n), form), residuals(rng.standard_normal(n), form)
+        two, one = res * res_second, res ** 2
+        assert abs(hjb_variants.two_sample_mse_f(res, res_second) - mean ** 2) < 5 * two.std() / np.sqrt(n)
+        assert abs(one.mean() - (mean ** 2 + var)) < 5 * one.std() / np.sqrt(n)
+        assert var > 0.1 * mean ** 2  # the variance term is not negligible here: the two estimates differ
