@@ -23,7 +23,7 @@ import sys
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
-from analysis import arms, figures, report, runs, stats  # noqa: E402
+from analysis import arms, figures, report, runs, stats, variants  # noqa: E402
 from analysis.rules import DIP_VARIANTS, PILOT_SEEDS, PILOT_VARIANTS, STEP_SEEDS, STEP_VARIANTS  # noqa: E402
 
 
@@ -35,6 +35,7 @@ def load_tables(results):
     fresh, fresh_missing = runs.load_arm(results, "sb3-fresh")
     pilot, pilot_missing = runs.load_step(results, "reacher-step-pilot", PILOT_VARIANTS, PILOT_SEEDS)
     step, step_missing = runs.load_step(results, "reacher-step", STEP_VARIANTS, STEP_SEEDS)
+    hjb, hjb_missing = runs.load_variants(results)
     dip, _ = runs.load_cells(results, [(("Reacher-v4", v), os.path.join(results, "reacher-dip", "Reacher-v4", v))
                                        for v in DIP_VARIANTS], [])
 
@@ -47,7 +48,8 @@ def load_tables(results):
     return {"logs": (study, apart, fresh), "study": (scored(study), missing), "sweep": (scored(sweep), sweep_missing),
             "apart": (scored(apart), apart_missing), "fresh": (scored(fresh), fresh_missing),
             "pilot": (stepped(pilot, PILOT_VARIANTS), pilot_missing),
-            "step": (stepped(step, STEP_VARIANTS), step_missing), "dip": scored(dip)}
+            "step": (stepped(step, STEP_VARIANTS), step_missing), "dip": scored(dip),
+            "variants": (scored(hjb), hjb_missing)}
 
 
 def summary(t):
@@ -56,7 +58,8 @@ def summary(t):
     lines = (report.study_section(study, missing) + report.lambda_section(study, sweep, sweep_missing)
              + arms.clip_apart_section(study, apart, apart_missing) + arms.fresh_section(*t["fresh"])
              + arms.dip_test_section(study, t["dip"])
-             + arms.step_section(*t["pilot"], *t["step"]) + arms.early_dip_section(study, apart, t["dip"]))
+             + arms.step_section(*t["pilot"], *t["step"]) + arms.early_dip_section(study, apart, t["dip"])
+             + variants.variants_section(t["variants"][0], apart, t["variants"][1]))
     return "\n".join(lines) + "\n"
 
 

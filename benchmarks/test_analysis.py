@@ -407,3 +407,26 @@ def test_dip_test_counts_each_seed_once_when_pooled(monkeypatch):
     assert rows["1-10", "ppo"][0] == "6 of 10"  # the study's own rows: seeds 2, 4, 6 and all of 8-10
     pooled = dict(re.findall(r"\| ([\w-]+) \| 1-\d+ \| (\d+ of \d+) \|", out))
     assert pooled == {"ppo": "13 of 27", "hjbppo": "0 of 27", "sb3-ppo": "7 of 27", "hjbppo-consistent": "3 of 10"}
+
+
+@pytest.mark.parametrize("shift,word", [(0.0, "not shown to explain it"), (5.0, "it explains part of it"),
+                                        (20.0, "that piece explains the deficit")])
+def test_the_variants_reading_follows_its_rule(monkeypatch, shift, word):
+    """FD (the clip-apart consistent form) ends at 0-9 by seed, PPO at 10-19; a variant at FD + shift: level with
+    FD, between the two (above FD, below PPO), or above both. Rule 3's reading, per arm, and the section's verdicts."""
+    from analysis import variants
+    monkeypatch.setattr(stats, "REPS", 200)
+    seeds = rules.VARIANT_SEEDS
+
+    def cell(base):
+        return [{"seed": k, "final": base + k - 1.0, "auc": base + k - 1.0} for k in seeds]
+    apart = {(t, v): cell(b) for t in rules.VARIANT_TASKS for v, b in (("hjbppo-consistent", 0.0), ("ppo", 10.0))}
+    hjb = {(t, a): cell(shift) for t in rules.VARIANT_TASKS for a in rules.VARIANT_ARMS}
+    out = "\n".join(variants.variants_section(hjb, apart, []))
+    for arm in rules.VARIANT_ARMS:
+        assert re.search(rf"\| {arm} \| [\d.]+ \[[\d., ]+\] \| [^|]+ \| [\d.]+ \[[\d., ]+\] \| [^|]+ \| {word} \|", out)
+    assert ("Reading (rule 3): no variant explains any part of it" in out) == (word == "not shown to explain it")
+    assert variants.reading((0.6, 0.9), (0.4, 0.6)) == "that piece explains the deficit"
+    assert variants.reading((0.6, 0.9), (0.1, 0.4)) == "it explains part of it"
+    assert variants.reading((0.4, 0.9), (0.6, 0.9)) == "not shown to explain it"
+    assert "(no run of the arm has finished yet)" in "\n".join(variants.variants_section({}, apart, []))

@@ -184,3 +184,41 @@ EARLY_DIP_RULE = (
     f"{STEP_DIP:g} / (Reacher-v4's range), so that on Reacher-v4 the rule is the dip test's (drawdown > {STEP_DIP:g}) "
     "exactly. Per task, for the study's runs and the clip-apart arm's: dips per variant and Fisher's exact test "
     "(two-sided) against PPO of the same clip; *fewer dips* or *more dips* where p < 0.05.")
+
+
+VARIANT_TASKS = ("Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Reacher-v4")
+VARIANT_ARMS = ("simulator-drift", "two-sample", "smooth-steps")
+VARIANT_SEEDS = tuple(range(1, 11))
+VARIANT_RULES = [
+    "Rules (fixed before any run of the arm). The question: with the gradient clip apart, HJBPPO still ends below "
+    "PPO. Eq. (6) departs from the HJB equation it stands for (eq. 3) in three ways, each a variant of the HJB term: "
+    "*simulator-drift* replaces the finite difference (x_{t+1} - x_t) / dt by the simulator's own f(x_t, u_t) "
+    "(d(obs)/dt from MuJoCo's accelerations, benchmarks/hjb_variants.py); *two-sample* replaces the squared residual "
+    "of one sampled action by res * res', res' the residual of a second action drawn from the policy at the same "
+    "state and stepped from a copy of its state, an unbiased estimate of the policy's squared residual (E_u res)^2 "
+    "without the variance Var_u res; *smooth-steps* averages MSE_f over the steps where Theorem 1's assumptions hold "
+    "(no contact begins or ends within the step, no joint at a limit, no velocity at its clip).",
+    "1. Arms: each variant on the consistent form (the form whose zero is, to first order, the fixed point of the TD "
+    "target MSE_u aims at, so that a variant is judged on the term's physics and not on eq. (6)'s per-second reading "
+    "of gamma and R), with the gradient clip apart (Algorithm 1's two steps) and Table 2's lambda, on "
+    f"{', '.join(VARIANT_TASKS)} at 1M steps, seeds {VARIANT_SEEDS[0]}-{VARIANT_SEEDS[-1]}, in "
+    "results/hjb-variants/<task>/<arm>/seed<k>/. The comparators are the committed clip-apart runs of the same seeds: "
+    "`hjbppo-consistent` (the finite difference, *FD*) and `ppo`.",
+    "2. Verdicts: per task on the claim's metric and across the four tasks on final return, P(variant > FD) and "
+    "P(variant > PPO), with the study's verdict rule and the tie rule.",
+    "3. What each outcome means, per variant, across the four tasks: where the CI of P(variant > FD) lies above 0.5 "
+    "and that of P(variant > PPO) does not lie below 0.5, **that piece explains the deficit**; where P(variant > FD) "
+    "lies above 0.5 and P(variant > PPO) below, **it explains part of it**; otherwise it is **not shown to explain "
+    "it**. Where no variant explains any part, the README says the deficit is **the HJB term itself**, as far as "
+    "these seeds resolve.",
+    "4. The mechanism, reported beside the verdicts (no verdict of its own): two-sample, the share of the "
+    "single-sample MSE_f that is variance, 1 - mean(res res') / mean(res^2), per update; smooth-steps, the fraction "
+    "of steps kept, per update; simulator-drift, |f_simulator - f_difference| / |f_simulator| (Euclidean norms) per "
+    "transition, its median over each update; each as the mean over a run's updates and over seeds. And for every run"
+    " of the arms and its comparators, at the end of training, the critic's action sensitivity: on 100 states of the "
+    "run's own policy (every 10th state of a 1000-step rollout of its final policy from seed 0), 32 actions each "
+    "sampled from that policy, each next state simulated from the saved state; per state the standard deviation of "
+    "V(x') over the 32, its mean over the states, relative to the PPO critic of the same seed on the same next "
+    "states.",
+    "5. The LQR: each variant (simulator-drift: A x + B u; two-sample; smooth-steps, which keeps every step there), 5 "
+    "seeds, in the LQR study's table: each critic against V^pi and V*_step."]

@@ -13,6 +13,9 @@ from .rules import LAST_STEPS, STEP_DIP, STEP_UPDATES, WINDOW
 from .stats import drawdown
 
 
+MECHANISM_COLUMNS = ("variance_share", "kept_fraction", "drift_gap")  # rules.VARIANT_RULES, rule 4
+
+
 def read_csv(path):
     """{column: float array} of a run's CSV, empty cells NaN. pandas' parser with Python's own float conversion
     (round_trip: the same doubles as float()), as csv.DictReader's row loop was half of plot.py's time."""
@@ -47,6 +50,13 @@ def load_arm(results, arm):
                                 for v in ARMS[arm]["variants"]], planned)
 
 
+def load_variants(results):
+    """{(task, arm): [run, ...]} of the HJB-term variants' finished runs (results/hjb-variants/), and the missing."""
+    from .rules import VARIANT_ARMS, VARIANT_SEEDS, VARIANT_TASKS
+    cells = [((t, a), os.path.join(results, "hjb-variants", t, a)) for t in VARIANT_TASKS for a in VARIANT_ARMS]
+    return load_cells(results, cells, [(t, a, VARIANT_SEEDS) for t in VARIANT_TASKS for a in VARIANT_ARMS])
+
+
 def load_cells(results, cells, planned):
     """Read the finished runs of each (key, directory) cell; missing: planned seeds without eval.json, and
     unfinished run directories, as (*key, seed)."""
@@ -74,7 +84,8 @@ def scores(run):
     (the 50-episode running return at every update), i.e. the area under it over its length; init: its first point;
     kl: the median over updates of approx_kl; ev: the mean explained variance of the second half of training;
     entropy_final, entropy_late: the policy's entropy at the last update and its mean over the second half;
-    early: the dip test's drawdown over the first 40 updates (early_drawdown)."""
+    early: the dip test's drawdown over the first 40 updates (early_drawdown); and the mean over updates of each of
+    the HJB-term variants' mechanism columns a run logs (MECHANISM_COLUMNS)."""
     ep, progress = run["episodes"], run["progress"]
     last = ep["global_step"] > progress["global_step"][-1] - LAST_STEPS
     late = progress["global_step"] > progress["global_step"][-1] / 2
@@ -83,7 +94,8 @@ def scores(run):
             "kl": float(np.nanmedian(progress["approx_kl"])),
             "ev": float(np.nanmean(progress["explained_variance"][late])),
             "entropy_final": float(progress["entropy"][-1]), "entropy_late": float(np.mean(progress["entropy"][late])),
-            "early": early_drawdown(run)}
+            "early": early_drawdown(run),
+            **{k: float(np.nanmean(progress[k])) for k in MECHANISM_COLUMNS if k in progress}}
 
 
 def stability(run):
