@@ -104,3 +104,50 @@ def two_sample_mse_f(res, res_second):
     actions u, u' ~ pi(.|x). Its expectation is (E_u res)^2, the squared residual of the policy's HJB equation, where
     mean(res^2) adds Var_u res; it can be negative on a minibatch (its gradient is what counts)."""
     return (res * res_second).mean(-1)
+
+
+def sample_actions(agent, obs, n, generator, space):
+    """n actions of the agent's Gaussian policy at obs [1, obs_dim], clipped to the action space (as the env gets
+    them)."""
+    import torch
+
+    with torch.no_grad():
+        mean = agent.mean(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+        eps = torch.randn((n, mean.shape[-1]), generator=generator).numpy()
+        return np.clip(mean + agent.actor_logstd.exp().numpy() * eps, space.low, space.high)
+
+
+def policy_states(env_id, agent, states=100, every=10, seed=0):
+    """Rule 4's states (rules.VARIANT_RULES): every `every`-th state of a rollout of the agent's own policy from
+    `seed`, each as hjbppo's exact-resume state (envs_state), with the envs they belong to."""
+    import torch
+
+    import hjbppo
+
+    envs = {"envs": [hjbppo.make_env(env_id)], "returns": np.zeros(1), "lengths": np.zeros(1, dtype=int)}
+    obs, generator, saved = hjbppo.reset_envs(envs, seed), torch.Generator().manual_seed(seed), []
+    for t in range(states * every):
+        if t % every == 0:
+            saved.append(hjbppo.envs_state(envs, obs))
+        obs = hjbppo.step_envs(envs, sample_actions(agent, obs, 1, generator, envs["envs"][0].action_space))[0]
+    return envs, saved
+
+
+def action_sensitivity(envs, saved, agent, critics, actions=32, seed=0):
+    """Rule 4's action sensitivity: at each saved state, `actions` actions sampled from the agent's policy, each next
+    state x' simulated from the saved state (restored exactly); per critic (name: a function of a float32 obs
+    batch returning V), the standard deviation of V(x') over the actions, its mean over the states. Every critic
+    sees the same next states, so their ratio compares the critics alone."""
+    import torch
+
+    import hjbppo
+
+    generator, spread = torch.Generator().manual_seed(seed), {name: [] for name in critics}
+    for state in saved:
+        next_obs = []
+        for action in sample_actions(agent, state["obs"], actions, generator, envs["envs"][0].action_space):
+            hjbppo.restore_envs(envs, state, seed)
+            next_obs.append(hjbppo.step_envs(envs, action[None])[1][0])  # the real x', also at an episode's end
+        for name, critic in critics.items():
+            spread[name].append(float(np.std(critic(np.asarray(next_obs, dtype=np.float32)))))
+    return {name: float(np.mean(v)) for name, v in spread.items()}

@@ -176,3 +176,41 @@ def test_two_sample_mse_f_is_the_squared_mean_residual_and_one_sample_adds_its_v
         assert abs(hjb_variants.two_sample_mse_f(res, res_second) - mean ** 2) < 5 * two.std() / np.sqrt(n)
         assert abs(one.mean() - (mean ** 2 + var)) < 5 * one.std() / np.sqrt(n)
         assert var > 0.1 * mean ** 2  # the variance term is not negligible here: the two estimates differ
+
+
+def test_action_sensitivity_is_the_spread_of_the_critic_over_next_states_of_sampled_actions():
+    """The LQR, a linear policy u = -k x + sigma z and a quadratic critic V(x) = -x'Px: V(x') with x' = Ad x + Bd u is
+    a quadratic a + b z + c z^2 in the noise, so its standard deviation at a state is sqrt(b^2 + 2c^2) exactly. Over
+    20,000 actions a state the measured spread matches it (2%), the states are the policy's own (every 10th of its
+    rollout, in order), and a critic twice as steep is exactly twice as sensitive on the same samples."""
+    import torch
+
+    sys.path.insert(0, os.path.dirname(HERE))
+    env_id = "benchmarks.lqr:LinearQuadratic-v0"
+
+    class Linear:  # the policy: mean -k x, log sigma
+        actor_logstd = torch.tensor([np.log(0.5)])
+
+        def mean(self, x):
+            return -(x @ torch.tensor([[0.8], [0.3]], dtype=x.dtype))
+
+    agent, p = Linear(), np.array([[2.0, 0.3], [0.3, 1.0]])
+    envs, saved = hjb_variants.policy_states(env_id, agent, states=4, every=10, seed=2)
+    assert len(saved) == 4 and not saved[0]["unsaved"]
+    ad, bd = lqr.zoh()
+
+    def value(x):
+        return -np.einsum("ni,ij,nj->n", x.astype(np.float64), p, x.astype(np.float64))
+    got = hjb_variants.action_sensitivity(envs, saved, agent, {"V": value, "2V": lambda x: 2 * value(x)},
+                                          actions=20_000, seed=0)
+    spreads = []
+    for state in saved:
+        x = state["obs"][0]
+        mu, sigma = float(-(x @ np.array([0.8, 0.3]))), 0.5
+        base = ad @ x + bd[:, 0] * mu  # x' = base + d z
+        d = bd[:, 0] * sigma
+        b, c = -2 * base @ p @ d, -d @ p @ d  # V(x') = -base'P base + b z + c z^2
+        spreads.append(np.sqrt(b ** 2 + 2 * c ** 2))
+    assert got["V"] == pytest.approx(np.mean(spreads), rel=0.02) and got["2V"] == pytest.approx(2 * got["V"], rel=1e-12)
+    rollout = hjb_variants.policy_states(env_id, agent, states=4, every=10, seed=2)[1]
+    assert all(np.array_equal(s["obs"], r["obs"]) for s, r in zip(saved, rollout))  # the same states, seeded
