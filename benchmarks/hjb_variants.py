@@ -31,13 +31,18 @@ def scratch_data(env):
     return mujoco.MjData(env.unwrapped.model)
 
 
+def load_scratch(env, scratch, action):
+    """The env's current state (its solver warm start too) into scratch, with ctrl = the clipped action."""
+    data = env.unwrapped.data
+    scratch.qpos[:], scratch.qvel[:], scratch.act[:] = data.qpos, data.qvel, data.act
+    scratch.qacc_warmstart[:], scratch.time = data.qacc_warmstart, data.time
+    scratch.ctrl[:] = np.clip(action, env.action_space.low, env.action_space.high)
+
+
 def qacc(env, scratch, action):
     """MuJoCo's instantaneous joint accelerations at the env's current state with ctrl = the clipped action."""
-    model, data = env.unwrapped.model, env.unwrapped.data
-    scratch.qpos[:], scratch.qvel[:], scratch.act[:] = data.qpos, data.qvel, data.act
-    scratch.time = data.time
-    scratch.ctrl[:] = np.clip(action, env.action_space.low, env.action_space.high)
-    mujoco.mj_forward(model, scratch)
+    load_scratch(env, scratch, action)
+    mujoco.mj_forward(env.unwrapped.model, scratch)
     return scratch.qacc.copy()
 
 
@@ -82,10 +87,8 @@ def step_is_smooth(env_id, env, scratch, action):
     if env_id.startswith("benchmarks.lqr"):
         return True, None
     base = env.unwrapped
-    model, data = base.model, base.data
-    scratch.qpos[:], scratch.qvel[:], scratch.act[:] = data.qpos, data.qvel, data.act
-    scratch.qacc_warmstart[:], scratch.time = data.qacc_warmstart, data.time
-    scratch.ctrl[:] = np.clip(action, env.action_space.low, env.action_space.high)
+    model = base.model
+    load_scratch(env, scratch, action)
     clip = VELOCITY_CLIP.get(env_id, np.inf)
     smooth, pairs = bool((np.abs(scratch.qvel) < clip).all()), []
     for _ in range(base.frame_skip):

@@ -151,18 +151,23 @@ def fresh_section(fresh, missing):
     return out + missing_line("fresh-seed runs", missing)
 
 
+def early_by_seed(table, variant):
+    """{seed: the dip test's drawdown} of a variant's Reacher-v4 runs in a scored table."""
+    return {g["seed"]: g["early"] for g in table.get(("Reacher-v4", variant), [])}
+
+
 def dip_test_section(study, dip):
     """The Reacher dip test: its rule, the seeds it shares with the study, and per variant the dips, Fisher's test
     and P(drawdown > PPO's), on the study's seeds 1-10, on seeds 8-27 and on 11-27; then pooled over seeds 1-27,
     each seed once. study, dip: scored runs (their "early" score is the dip test's drawdown)."""
     out = ["", "## The Reacher dip test on seeds 8-27", "", DIP_RULE, "", DIP_OVERLAP]
-    falls = {v: {g["seed"]: g["early"] for g in dip.get(("Reacher-v4", v), [])} for v in DIP_VARIANTS}
+    falls = {v: early_by_seed(dip, v) for v in DIP_VARIANTS}
     if not all(set(falls[v]) == set(DIP_SEEDS) for v in DIP_VARIANTS):
         return out + ["", "(the dip test's runs have not all finished yet)"]
     out += ["", "The study's runs at seeds 1-10 (their first 40 updates) by the same rule, then the test:", "",
             "| seeds | variant | dips | median drawdown | Fisher p vs ppo | P(drawdown > ppo's) [95% CI] |",
             "|---|---|---|---|---|---|"]
-    ours = {v: {g["seed"]: g["early"] for g in study.get(("Reacher-v4", v), [])} for v in DIP_VARIANTS}
+    ours = {v: early_by_seed(study, v) for v in DIP_VARIANTS}
     for seeds, source in ((tuple(sorted(ours["ppo"])), ours), (DIP_SEEDS, falls),
                           (tuple(s for s in DIP_SEEDS if s > 10), falls)):
         if not all(set(seeds) <= set(source[v]) for v in DIP_VARIANTS):
@@ -176,9 +181,8 @@ def dip_test_section(study, dip):
                 cells = [f"{fisher(dips, ppo_dips, n, n):.2g}", f"{p:.2f} [{lo:.2f}, {hi:.2f}]"]
             out.append(f"| {seeds[0]}-{seeds[-1]} | {v} | {dips} of {n} | {np.median(x[v]):.1f} | " + " | ".join(cells)
                        + " |")
-    pooled = {v: {**{g["seed"]: g["early"] for g in study.get(("Reacher-v4", v), []) if g["seed"] < DIP_SEEDS[0]},
-                  **falls.get(v, {})} for v in (*DIP_VARIANTS, "hjbppo-consistent")}
-    pooled["hjbppo-consistent"] = {g["seed"]: g["early"] for g in study.get(("Reacher-v4", "hjbppo-consistent"), [])}
+    pooled = {v: {**{s: d for s, d in ours[v].items() if s < DIP_SEEDS[0]}, **falls[v]} for v in DIP_VARIANTS}
+    pooled["hjbppo-consistent"] = early_by_seed(study, "hjbppo-consistent")
     out += ["", "Pooled, each seed once:", "", "| variant | seeds | dips |", "|---|---|---|"]
     for v, f in pooled.items():
         if f:

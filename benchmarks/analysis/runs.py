@@ -9,7 +9,7 @@ import pandas as pd
 from replicate import ARMS, TASKS, VARIANTS, grid
 from replicate import parse_args as study_args
 
-from .rules import LAST_STEPS, STEP_DIP, STEP_UPDATES, WINDOW
+from .rules import LAST_STEPS, STEP_DIP, STEP_UPDATES, VARIANT_ARMS, VARIANT_SEEDS, VARIANT_TASKS, WINDOW
 from .stats import drawdown
 
 
@@ -52,7 +52,6 @@ def load_arm(results, arm):
 
 def load_variants(results):
     """{(task, arm): [run, ...]} of the HJB-term variants' finished runs (results/hjb-variants/), and the missing."""
-    from .rules import VARIANT_ARMS, VARIANT_SEEDS, VARIANT_TASKS
     cells = [((t, a), os.path.join(results, "hjb-variants", t, a)) for t in VARIANT_TASKS for a in VARIANT_ARMS]
     return load_cells(results, cells, [(t, a, VARIANT_SEEDS) for t in VARIANT_TASKS for a in VARIANT_ARMS])
 
