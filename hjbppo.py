@@ -590,7 +590,7 @@ def open_logs(run, args, engine, resumed):  # config.json (with a record of ever
     save_file(os.path.join(run["dir"], "config.json"), json.dumps(config, indent=2).encode())
     from torch.utils.tensorboard import SummaryWriter  # late: slow to import; purge_step hides redone steps
     run["writer"] = SummaryWriter(run["dir"], purge_step=run["global_step"] + 1 if resumed else None)
-    for name, header in (("progress", PROGRESS_COLUMNS),
+    for name, header in (("progress", run.setdefault("columns", PROGRESS_COLUMNS)),  # a research variant adds its own
                          ("episodes", ("global_step", "episodic_return", "episodic_length"))):
         run[name + "_file"] = open(os.path.join(run["dir"], name + ".csv"), "a", newline="")
         run[name] = csv.writer(run[name + "_file"])
@@ -655,10 +655,10 @@ def log_update(run, args, batch, episodes, losses, new_logprobs, entropy, learni
            "clipfrac": ((ratio - 1).abs() > args.clip_coef).float().mean().item(),
            "explained_variance": float("nan") if var_y == 0 else
            1 - (batch["returns"] - batch["values"]).var().item() / var_y, "learning_rate": learning_rate}
-    run["progress"].writerow([row[k] for k in PROGRESS_COLUMNS])
+    run["progress"].writerow([row[k] for k in run["columns"]])
     run["progress_file"].flush(), run["episodes_file"].flush()
     for tag, value in {"charts/SPS": sps, "charts/learning_rate": learning_rate, **{"losses/" + k: row[k] for k in
-                       PROGRESS_COLUMNS[6:] if k != "learning_rate"}}.items():  # mse_u to clip_scale_critic
+                       run["columns"][6:] if k != "learning_rate"}}.items():  # mse_u to clip_scale_critic
         run["writer"].add_scalar(tag, value, run["global_step"])
     total = run["num_updates"] * len(batch["obs"])
     print(f"update {run['update']}/{run['num_updates']} | step {run['global_step']}/{total} | {sps:.0f} SPS | "

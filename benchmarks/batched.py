@@ -38,6 +38,7 @@ from torch import nn
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import hjbppo  # noqa: E402
+import hjb_variants  # noqa: E402
 
 FORMAT = "hjbppo-batched-3"
 # The per-layer gradients are views into each group's [K, P] buffer (as hjbppo.make_optimizer's are into [P]); autograd
@@ -52,9 +53,12 @@ def fail(message, code=2):
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], add_help=False, allow_abbrev=False)
+    p.error = lambda message: fail(f"{message} (python benchmarks/batched.py --help lists the flags)")
     p.add_argument("--seeds", type=int, nargs="+", help="one agent per seed, trained together (required)")
     p.add_argument("--run-dir", help="the batch directory: DIR/seed<k>/ per seed, and the batch's checkpoint "
                    "DIR/checkpoint_seeds<k1-k2-...>.pt (required)")
+    p.add_argument("--hjb-variant", choices=hjb_variants.VARIANTS, help="a research variant of the HJB term, on the "
+                   "consistent form (benchmarks/hjb_variants.py; default: eq. (6)'s)")
     p.add_argument("-h", "--help", action="store_true")
     ours, rest = p.parse_known_args(argv)
     if ours.help:
@@ -75,6 +79,10 @@ def parse_args(argv=None):
     for i, seed in enumerate(ours.seeds):  # hjbppo.py's own checks and one-line errors, per seed (--seed's range too)
         with contextlib.redirect_stdout(io.StringIO()) if i else contextlib.nullcontext():  # its notes once
             seed_args.append(hjbppo.parse_args([*rest, "--seed", str(seed), "--run-dir", ours.run_dir]))
+    try:
+        hjb_variants.check_args(ours.hjb_variant, seed_args)
+    except ValueError as e:
+        fail(str(e))
     return ours, seed_args
 
 
@@ -159,9 +167,11 @@ def make_optimizer(agent, args):
 
 
 # ----------------------------------------------------------------------------- one iteration, K seeds
-def collect_rollouts(envs, agent, obs, eps, stop=None):
+def collect_rollouts(envs, agent, obs, eps, stop=None, variant=None):
     """hjbppo.collect_rollout for K seeds: one batched actor call per step, then each seed's envs step. obs [K, N, D],
-    eps [K, T, N, A]. Returns the rollout (numpy [T, K, N, ...]), the next obs and each seed's finished episodes."""
+    eps [K, T, N, A]. Returns the rollout (numpy [T, K, N, ...]), the next obs and each seed's finished episodes.
+    variant: --hjb-variant's state (hjb_variants.engine_state); what it records of each step joins the rollout, which
+    is the default's otherwise."""
     K, T, N, act_dim = eps.shape
     noise = (agent.actor_logstd.exp()[:, None, None] * eps).detach().cpu().numpy()
     policy_mean = agent.numpy_mean()
@@ -172,10 +182,14 @@ def collect_rollouts(envs, agent, obs, eps, stop=None):
     episodes = [[] for _ in range(K)]
     for t in range(T):
         ro["obs"][t] = obs
-        ro["actions"][t] = policy_mean(ro["obs"][t]) + noise[:, t]
+        mean = policy_mean(ro["obs"][t])
+        ro["actions"][t] = mean + noise[:, t]
         for k, env in enumerate(envs):
+            actions = np.clip(ro["actions"][t, k], space.low, space.high)
+            if variant:
+                hjb_variants.record(variant, ro, t, k, env, actions, mean[k])
             obs[k], ro["next_obs"][t, k], ro["rewards"][t, k], ro["terminations"][t, k], ro["truncations"][t, k], \
-                ended = hjbppo.step_envs(env, np.clip(ro["actions"][t, k], space.low, space.high))
+                ended = hjbppo.step_envs(env, actions)
             episodes[k] += [((t + 1) * N, episodic_return, length) for episodic_return, length in ended]
         if stop is not None and stop.is_set():
             return None, obs, episodes
@@ -185,8 +199,8 @@ def collect_rollouts(envs, agent, obs, eps, stop=None):
 def compute_advantages(agent, ro, args):
     """hjbppo.compute_advantages for K seeds: a batch of [K, T * N, ...] tensors; GAE runs on [T, K * N] columns."""
     T, K, N = ro["rewards"].shape
-    flat = {k: torch.from_numpy(ro[k]).to(args.device).transpose(0, 1).reshape(K, T * N, -1)
-            for k in ("obs", "next_obs", "actions")}
+    flat = {k: torch.from_numpy(ro[k]).to(args.device).transpose(0, 1).reshape(K, T * N, *ro[k].shape[3:])
+            for k in ("obs", "next_obs", "actions", *hjb_variants.RECORDS) if k in ro}  # --hjb-variant's too
     rewards = torch.from_numpy(ro["rewards"])  # [T, K, N]
     with torch.no_grad():
         values = agent.value(flat["obs"]).cpu().reshape(K, T, N).transpose(0, 1)
@@ -207,11 +221,12 @@ def update_networks(agent, optimizer, batch, perms, args):
     flat_params = [p for group in optimizer.param_groups for p in group["params"]]
     losses, new_logprobs = [], torch.zeros((len(perms), K, batch_size), device=args.device)
     rows = torch.arange(K, device=args.device)[:, None]
+    loss_of = hjb_variants.minibatch_loss if getattr(args, "hjb_variant", None) else hjbppo.minibatch_loss
     for epoch, perm in enumerate(perms):
         shuffled = {k: v[rows, perm] for k, v in batch.items()}
         for start in range(0, batch_size, args.minibatch_size):
             mb = {k: v[:, start:start + args.minibatch_size] for k, v in shuffled.items()}
-            loss, parts, new_logprob = hjbppo.minibatch_loss(agent, mb, args)
+            loss, parts, new_logprob = loss_of(agent, mb, args)
             optimizer.zero_grad(set_to_none=False)
             loss.sum().backward()  # the seeds share no parameter: each gets its own gradient
             clipped = hjbppo.clip_gradients(flat_params, args.max_grad_norm, args.clip_grad)  # per seed
@@ -250,14 +265,17 @@ def train(ours, seed_args):
     template = agents[0]
     agent = StackedAgent(agents).to(args.device)
     optimizer = make_optimizer(agent, args)
-    batch_run = open_batch(ours, seed_args, envs, agent, optimizer, generators)
+    variant = ours.hjb_variant and hjb_variants.engine_state(ours.hjb_variant, args.env_id, envs, ours.seeds)
+    batch_run = open_batch(ours, seed_args, envs, agent, optimizer, generators, variant)
     runs, obs = batch_run["runs"], batch_run["obs"]
     failed = batch_run["failed"]
     with write_errors_in_one_line(batch_run, ours):
         while batch_run["update"] < batch_run["num_updates"] and not batch_run["stop"].is_set():
             t0 = time.time()
             eps = torch.stack([torch.randn((T, N, act_dim), generator=g) for g in generators]).to(args.device)
-            rollout, obs, episodes = collect_rollouts(envs, agent, obs, eps, batch_run["stop"])
+            if variant:
+                hjb_variants.draw_second_actions(variant, agent.actor_logstd, (T, N, act_dim))
+            rollout, obs, episodes = collect_rollouts(envs, agent, obs, eps, batch_run["stop"], variant)
             if rollout is None:
                 break
             batch = compute_advantages(agent, rollout, args)
@@ -272,7 +290,8 @@ def train(ours, seed_args):
                 if a.seed in failed:
                     continue
                 seed_losses = {name: v[k] for name, v in losses.items()}
-                hjbppo.log_update(run, a, {n: v[k] for n, v in batch.items()}, episodes[k], seed_losses,
+                hjbppo.log_update(run, a, {n: v[k] for n, v in batch.items()}, episodes[k],
+                                  {**seed_losses, **hjb_variants.columns(variant, rollout, k, seed_losses, a.dt)},
                                   new_logprobs[:, k], hjbppo.gaussian_entropy(agent.actor_logstd[k]).item(),
                                   optimizer.param_groups[0]["lr"], rollout_s / K, update_s / K)
                 if not all(math.isfinite(v) for v in seed_losses.values()):
@@ -288,12 +307,13 @@ def train(ours, seed_args):
         return close_batch(batch_run, ours, seed_args, agent, template, failed)
 
 
-def open_batch(ours, seed_args, envs, agent, optimizer, generators):
+def open_batch(ours, seed_args, envs, agent, optimizer, generators, variant=None):
     """Per seed the run dict, directory and logs of hjbppo.open_run; one checkpoint and one signal handler for all."""
     args = seed_args[0]
     path = checkpoint_path(ours.run_dir, ours.seeds)
     batch_run = {"update": 0, "global_step": 0, "num_updates": args.total_timesteps // (args.num_steps * args.num_envs),
-                 "stop": threading.Event(), "agent": agent, "optimizer": optimizer, "runs": [], "failed": {}}
+                 "stop": threading.Event(), "agent": agent, "optimizer": optimizer, "runs": [], "failed": {},
+                 "second_generators": variant["generators"] if variant else []}
     ckpt = None
     if not os.path.isdir(ours.run_dir):
         hjbppo.make_run_dir(ours.run_dir, "--run-dir", program="batched.py")
@@ -303,7 +323,8 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])
         batch_run.update(update=ckpt["update"], global_step=ckpt["global_step"], failed=ckpt["failed"])
-        for g, state in zip(generators, ckpt["generators"]):
+        for g, state in zip([*generators, *batch_run["second_generators"]],
+                            [*ckpt["generators"], *ckpt.get("second_generators", [])], strict=True):
             g.set_state(state)
         batch_run["obs"] = np.stack([hjbppo.restore_envs(e, state, a.seed + ckpt["global_step"])
                                      for e, state, a in zip(envs, ckpt["envs"], seed_args)])
@@ -312,7 +333,8 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators):
         batch_run["obs"] = np.stack([hjbppo.reset_envs(e, a.seed) for e, a in zip(envs, seed_args)])
     for k, (a, env) in enumerate(zip(seed_args, envs)):
         run = {"update": batch_run["update"], "global_step": batch_run["global_step"], "dir": seed_dir(ours, a.seed),
-               "num_updates": batch_run["num_updates"], "recent_returns": deque(maxlen=50), "envs": env}
+               "num_updates": batch_run["num_updates"], "recent_returns": deque(maxlen=50), "envs": env,
+               "columns": (*hjbppo.PROGRESS_COLUMNS, *hjb_variants.COLUMNS.get(ours.hjb_variant, ()))}
         if ckpt:
             run["recent_returns"].extend(ckpt["recent_returns"][k])
         elif os.path.exists(run["dir"]):
@@ -356,6 +378,7 @@ def boundary_state(batch_run, generators, obs):  # what hjbppo.checkpoint holds,
     runs = batch_run["runs"]
     return {"update": batch_run["update"], "global_step": batch_run["global_step"],
             "generators": [g.get_state() for g in generators],
+            **({"second_generators": [g.get_state() for g in sg]} if (sg := batch_run["second_generators"]) else {}),
             "recent_returns": [list(r["recent_returns"]) for r in runs],
             "envs": [hjbppo.envs_state(r["envs"], o) for r, o in zip(runs, obs)], "failed": dict(batch_run["failed"])}
 
@@ -380,8 +403,8 @@ def load_checkpoint(path, ours, seed_args):
     if ckpt["seeds"] != ours.seeds:
         fail(f"{path} holds seeds {ckpt['seeds']}, not {ours.seeds}; pass --seeds {' '.join(map(str, ckpt['seeds']))}")
     for saved, a in zip(ckpt["args"], seed_args):
-        for k, v in vars(a).items():
-            if k not in ("total_timesteps", "dt") and saved.get(k) != v:
+        for k in sorted(set(vars(a)) | set(saved)):  # --hjb-variant is in one of them only where it is given
+            if k not in ("total_timesteps", "dt") and saved.get(k) != (v := getattr(a, k, None)):
                 fail(f"--{k.replace('_', '-')} {v} contradicts the checkpoint's {saved.get(k)}; pass the batch's flags")
     return ckpt
 

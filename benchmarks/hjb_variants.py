@@ -8,10 +8,26 @@ is the default one bit for bit), then the chain rule through each task's observa
 is clipped to the action space, as the env's caller clips it (MuJoCo clamps it to ctrlrange too). Supported:
 Hopper-v4, Walker2d-v4, HalfCheetah-v4, Reacher-v4 and the LQR (benchmarks.lqr); any other env is refused in one
 line.
+
+The three variants (batched.py --hjb-variant; rules in benchmarks/analysis/rules.py VARIANT_RULES), each on the
+consistent form of eq. (6): simulator-drift (f as above), two-sample (mean(res * res') over a second action from a
+generator of its own, stepped from a copy of the state: the main trajectory and its draws are the default's) and
+smooth-steps (MSE_f over the steps where Theorem 1's assumptions hold). What each needs is recorded during the
+rollout (before_step) beside next_obs; minibatch_loss swaps it into the loss.
 """
+import argparse
+import math
+
 import mujoco
 import numpy as np
+import torch
 
+import hjbppo  # noqa: E402  (the repository root on the path: batched.py puts it there)
+
+VARIANTS = ("simulator-drift", "two-sample", "smooth-steps")
+RECORDS = ("drift", "next_obs2", "rewards2", "smooth")  # what the variants record of each step, beside next_obs
+COLUMNS = {"simulator-drift": ("drift_gap",), "two-sample": ("variance_share",), "smooth-steps": ("kept_fraction",)}
+SECOND_SEED = 1_000_003  # two-sample: seed k's second actions come from a generator seeded k + SECOND_SEED
 SUPPORTED = ("Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Reacher-v4", "benchmarks.lqr:LinearQuadratic-v0")
 VELOCITY_CLIP = {"Hopper-v4": 10.0, "Walker2d-v4": 10.0}  # the observation's clip of qvel (0 derivative where clipped)
 
@@ -21,9 +37,9 @@ class UnsupportedEnv(ValueError):
 
 
 def check_supported(env_id):
-    """The env ids the drift is defined for; a one-line error for any other."""
+    """The env ids the variants are defined for (the drift's observation maps); a one-line error for any other."""
     if env_id not in SUPPORTED:
-        raise UnsupportedEnv(f"the simulator's drift is defined for {', '.join(SUPPORTED)}, not {env_id}")
+        raise UnsupportedEnv(f"the HJB term's variants are defined for {', '.join(SUPPORTED)}, not {env_id}")
 
 
 def scratch_data(env):
@@ -70,7 +86,7 @@ def drift(env_id, env, scratch, action):
 
 def contact_pairs(data):
     """The set of touching geom pairs in data's last forward pass."""
-    return {tuple(sorted((int(c.geom1), int(c.geom2)))) for c in data.contact[:data.ncon]}
+    return set(map(tuple, np.sort(data.contact.geom[:data.ncon], axis=1).tolist()))  # arrays: 20x a Python loop
 
 
 def limit_active(data):
@@ -112,8 +128,6 @@ def two_sample_mse_f(res, res_second):
 def sample_actions(agent, obs, n, generator, space):
     """n actions of the agent's Gaussian policy at obs [1, obs_dim], clipped to the action space (as the env gets
     them)."""
-    import torch
-
     with torch.no_grad():
         mean = agent.mean(torch.as_tensor(obs, dtype=torch.float32)).numpy()
         eps = torch.randn((n, mean.shape[-1]), generator=generator).numpy()
@@ -123,10 +137,6 @@ def sample_actions(agent, obs, n, generator, space):
 def policy_states(env_id, agent, states=100, every=10, seed=0):
     """Rule 4's states (rules.VARIANT_RULES): every `every`-th state of a rollout of the agent's own policy from
     `seed`, each as hjbppo's exact-resume state (envs_state), with the envs they belong to."""
-    import torch
-
-    import hjbppo
-
     envs = {"envs": [hjbppo.make_env(env_id)], "returns": np.zeros(1), "lengths": np.zeros(1, dtype=int)}
     obs, generator, saved = hjbppo.reset_envs(envs, seed), torch.Generator().manual_seed(seed), []
     for t in range(states * every):
@@ -141,10 +151,6 @@ def action_sensitivity(envs, saved, agent, critics, actions=32, seed=0):
     state x' simulated from the saved state (restored exactly); per critic (name: a function of a float32 obs
     batch returning V), the standard deviation of V(x') over the actions, its mean over the states. Every critic
     sees the same next states, so their ratio compares the critics alone."""
-    import torch
-
-    import hjbppo
-
     generator, spread = torch.Generator().manual_seed(seed), {name: [] for name in critics}
     for state in saved:
         next_obs = []
@@ -154,3 +160,121 @@ def action_sensitivity(envs, saved, agent, critics, actions=32, seed=0):
         for name, critic in critics.items():
             spread[name].append(float(np.std(critic(np.asarray(next_obs, dtype=np.float32)))))
     return {name: float(np.mean(v)) for name, v in spread.items()}
+
+
+# ----------------------------------------------------------------------------- the variants in the engine
+def check_args(variant, seed_args):
+    """What --hjb-variant needs of hjbppo.py's flags (a ValueError with the one line to print otherwise); records the
+    variant in each seed's args, so in its config.json and its batch's checkpoint, which a resume must match."""
+    if not variant:
+        return
+    args = seed_args[0]
+    try:
+        check_supported(args.env_id)
+    except UnsupportedEnv as e:
+        raise ValueError(f"--hjb-variant {variant}: {e}; pick one of those --env-id's, or drop --hjb-variant") from None
+    if args.hjb_form != "consistent":
+        raise ValueError(f"--hjb-variant {variant} is a variant of the consistent form; add --hjb-form consistent")
+    if not args.lambda_hjb:
+        raise ValueError(f"--hjb-variant {variant} changes the HJB term, which --lambda-hjb 0 leaves out; give a "
+                         "lambda > 0")
+    for a in seed_args:
+        a.hjb_variant = variant
+
+
+def engine_state(variant, env_id, seed_envs, seeds):
+    """What batched.py carries for the variant: per seed its envs' helpers and (two-sample) its second actions'
+    generator, and the noise drawn from them for the rollout at hand."""
+    return {"name": variant, "env_id": env_id, "helpers": [helpers(variant, env_id, e) for e in seed_envs],
+            "generators": [torch.Generator().manual_seed(s + SECOND_SEED) for s in seeds] if variant == "two-sample"
+            else [], "noise2": None}
+
+
+def draw_second_actions(variant, log_std, shape):
+    """Two-sample: each seed's second-action noise sigma eps' [K, T, N, A] for the next rollout, from its own stream
+    (the main draws untouched)."""
+    if variant["generators"]:
+        eps2 = torch.stack([torch.randn(shape, generator=g) for g in variant["generators"]])
+        variant["noise2"] = (log_std.detach().cpu().exp()[:, None, None] * eps2).numpy()
+
+
+def record(variant, ro, t, k, envs, actions, mean):
+    """Into the rollout ro ([T, K, ...] arrays), what the variant needs of step t of seed k's envs, before they take
+    it under `actions` (clipped); mean: the policy's mean there, for the second action."""
+    space = envs["envs"][0].action_space
+    second = None if variant["noise2"] is None else np.clip(mean + variant["noise2"][k, t], space.low, space.high)
+    for name, v in before_step(variant["name"], variant["env_id"], envs, variant["helpers"][k], actions,
+                               second).items():
+        ro.setdefault(name, np.zeros((len(ro["obs"]), len(ro["obs"][0]), *v.shape), np.float32))[t, k] = v
+
+
+def helpers(variant, env_id, envs):
+    """Per env what the variant's before_step needs: a scratch MjData (drift, smooth), or a twin env (two-sample)."""
+    check_supported(env_id)
+    if variant == "two-sample":
+        return [hjbppo.make_env(env_id).unwrapped for _ in envs["envs"]]
+    return [None if env_id.startswith("benchmarks.lqr") else scratch_data(env) for env in envs["envs"]]
+
+
+def second_step(env, twin, action):
+    """The next obs and reward of `action` from the env's current state, stepped in its twin (the env untouched)."""
+    base = env.unwrapped
+    if hasattr(base, "x"):  # the LQR: its state is x
+        twin.x = base.x.copy()
+    else:  # MuJoCo: the whole mjData (state, warm start, time), so the twin's step is the env's own under `action`
+        mujoco.mj_copyData(twin.data, twin.model, base.data)
+    obs, reward = twin.step(action)[:2]
+    return obs, reward
+
+
+def before_step(variant, env_id, envs, helper, actions, second_actions=None):
+    """What the variant records for the step each env is about to take under `actions` (clipped, as it gets them):
+    {"drift": f [N, D]}, {"next_obs2": [N, D], "rewards2": [N]} or {"smooth": [N]}."""
+    pairs = list(zip(envs["envs"], helper, actions))
+    if variant == "simulator-drift":
+        return {"drift": np.stack([drift(env_id, env, scratch, a) for env, scratch, a in pairs])}
+    if variant == "smooth-steps":
+        return {"smooth": np.array([step_is_smooth(env_id, env, scratch, a)[0] for env, scratch, a in pairs])}
+    steps = [second_step(env, twin, a) for (env, twin, _), a in zip(pairs, second_actions)]
+    return {"next_obs2": np.stack([o for o, _ in steps]), "rewards2": np.array([r for _, r in steps])}
+
+
+def columns(variant, rollout, k, losses, dt):
+    """Rule 4's per-update quantity of seed k (its progress.csv column): from its rollout ([T, K, N, ...] arrays) or,
+    two-sample's, its losses; none without a variant."""
+    if not variant:
+        return {}
+    if variant["name"] == "two-sample":  # the share of the single-sample MSE_f that is variance
+        return {"variance_share": 1.0 - losses["mse_f"] / losses["mse_f_consistent"]}
+    ro = {n: v[:, k] for n, v in rollout.items()}
+    if variant["name"] == "simulator-drift":  # |f_simulator - f_difference| / |f_simulator|, the median transition's
+        f = ro["drift"].astype(np.float64)
+        difference = (ro["next_obs"].astype(np.float64) - ro["obs"]) / dt
+        return {"drift_gap": float(np.median(np.linalg.norm(f - difference, axis=-1) / np.linalg.norm(f, axis=-1)))}
+    return {"kept_fraction": float(ro["smooth"].mean())}
+
+
+def residual(value, grad_v, f, rewards, gamma, dt):
+    """hjbppo.hjb_residual's consistent form with the drift f given: V ln(gamma) / dt + R / dt + grad_x V . f."""
+    return (value * math.log(gamma) + rewards) / dt + (grad_v * f).sum(-1)
+
+
+def minibatch_loss(agent, mb, args):
+    """hjbppo.minibatch_loss with the variant's MSE_f in eq. (6)'s place (consistent form). The logged mse_f_paper and
+    mse_f_consistent stay the finite difference's single-sample ones; mse_f is the variant's, the one trained."""
+    loss, parts, new_logprob = hjbppo.minibatch_loss(agent, mb, argparse.Namespace(**{**vars(args), "lambda_hjb": 0}))
+    x = mb["obs"].detach().requires_grad_(True)
+    value = agent.value(x)
+    (grad_v,) = torch.autograd.grad(value.sum(), x, create_graph=True)
+    difference = (mb["next_obs"] - x.detach()) / args.dt
+    if args.hjb_variant == "simulator-drift":
+        mse_f = residual(value, grad_v, mb["drift"], mb["rewards"], args.gamma, args.dt).pow(2).mean(-1)
+    elif args.hjb_variant == "two-sample":
+        mse_f = two_sample_mse_f(residual(value, grad_v, difference, mb["rewards"], args.gamma, args.dt),
+                                 residual(value, grad_v, (mb["next_obs2"] - x.detach()) / args.dt, mb["rewards2"],
+                                          args.gamma, args.dt))
+    else:  # smooth-steps: the mean over the minibatch's smooth steps (0 where it has none)
+        squared = residual(value, grad_v, difference, mb["rewards"], args.gamma, args.dt).pow(2)
+        mse_f = (squared * mb["smooth"]).sum(-1) / mb["smooth"].sum(-1).clamp(min=1)
+    parts["mse_f"] = mse_f.detach()
+    return loss + args.lambda_hjb * mse_f, parts, new_logprob

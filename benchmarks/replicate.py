@@ -10,8 +10,9 @@ After the study's runs come the lambda-sensitivity runs: both HJBPPO forms on --
 times each of --lambda-factors, seeds --lambda-seeds, in results/lambda/<task>/<variant>/lambda<value>/seed<k>/
 (by default those of the three in --tasks; `--lambda-tasks` with no task skips them). Then the --arms, each in
 results/<arm>/<task>/<variant>/seed<k>/: sb3-fresh, ppo and sb3-ppo on HalfCheetah-v4 (if in --tasks) at seeds
---fresh-seeds; clip-apart, the study's tasks, variants and seeds trained with --clip-grad apart (`--arms` with no arm
-skips them).
+--fresh-seeds; clip-apart, the study's tasks, variants and seeds trained with --clip-grad apart; hjb-variants, the
+HJB term's variants (simulator-drift, two-sample, smooth-steps: batched.py --hjb-variant) on the consistent form with
+the clip apart, on Hopper-v4, Walker2d-v4, HalfCheetah-v4 and Reacher-v4 (`--arms` with no arm skips them).
 
 Engines: `--engine batched` (the default) trains the seeds of one (task, variant) together, in batches of up to
 --batch-seeds, through benchmarks/batched.py (seed k of a batch equals `hjbppo.py --seed k` up to float rounding);
@@ -47,6 +48,7 @@ TASKS = ("HalfCheetah-v4", "Ant-v4", "Reacher-v4", "Swimmer-v4", "InvertedDouble
          "HumanoidStandup-v4", "InvertedPendulum-v4", "Hopper-v4", "Walker2d-v4")  # the paper's ten
 VARIANT_FLAGS = {"ppo": ["--lambda-hjb", "0"], "hjbppo": [], "hjbppo-consistent": ["--hjb-form", "consistent"]}
 VARIANTS = (*VARIANT_FLAGS, "sb3-ppo")
+TERM_VARIANTS = ("simulator-drift", "two-sample", "smooth-steps")  # the HJB term's, batched.py --hjb-variant's
 # PPO with a smaller actor step (the Reacher-v4 step test, results/README.md): ppo-lr<alpha_1> lowers the actor's Adam
 # stepsize alone (the critic keeps Table 1's 3e-4, as HJBPPO's does), ppo-clip<epsilon> the clip range
 STEP_VARIANT = re.compile(r"ppo-(lr|clip)(\d+(\.\d*)?(e-?\d+)?)")
@@ -56,28 +58,36 @@ def variant_flags(variant):
     """hjbppo.py's flags of a variant: one of VARIANT_FLAGS, or a smaller-step PPO (STEP_VARIANT)."""
     if variant in VARIANT_FLAGS:
         return VARIANT_FLAGS[variant]
+    if variant in TERM_VARIANTS:
+        return ["--hjb-variant", variant]
     knob, value = STEP_VARIANT.fullmatch(variant).group(1, 2)
     return ["--lambda-hjb", "0", *({"lr": ["--learning-rate", value, "--critic-learning-rate", "3e-4"],
                                    "clip": ["--clip-coef", value]}[knob])]
 
 
 def variant_name(text):  # argparse type of --variants
-    if text in VARIANTS or STEP_VARIANT.fullmatch(text):
+    if text in VARIANTS or text in TERM_VARIANTS or STEP_VARIANT.fullmatch(text):
         return text
-    raise argparse.ArgumentTypeError(f"unknown variant {text}; pick from {', '.join(VARIANTS)}, ppo-lr<alpha_1> or "
-                                     "ppo-clip<epsilon>")
+    raise argparse.ArgumentTypeError(f"unknown variant {text}; pick from {', '.join(VARIANTS + TERM_VARIANTS)}, "
+                                     "ppo-lr<alpha_1> or ppo-clip<epsilon>")
+
+
 SB3_TASKS = ("HalfCheetah-v4", "Reacher-v4")
 LAMBDA_TASKS = ("HalfCheetah-v4", "Reacher-v4", "Hopper-v4")  # one per claim group with a large Table 2 lambda
 ARMS = {"sb3-fresh": {"tasks": ("HalfCheetah-v4",), "variants": ("ppo", "sb3-ppo"), "flags": []},  # the anchor, anew
-        "clip-apart": {"tasks": TASKS, "variants": tuple(VARIANT_FLAGS), "flags": ["--clip-grad", "apart"]}}
+        "clip-apart": {"tasks": TASKS, "variants": tuple(VARIANT_FLAGS), "flags": ["--clip-grad", "apart"]},
+        "hjb-variants": {"tasks": ("Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Reacher-v4"),
+                         "variants": TERM_VARIANTS,  # analysis/rules.py VARIANT_RULES
+                         "flags": ["--hjb-form", "consistent", "--clip-grad", "apart"]}}
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=list(TASKS))
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS), type=variant_name,
-                   help="also ppo-lr<alpha_1> and ppo-clip<epsilon>: PPO with a smaller actor step")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS + TERM_VARIANTS), type=variant_name,
+                   help="also ppo-lr<alpha_1> and ppo-clip<epsilon>: PPO with a smaller actor step; the HJB term's "
+                   "variants run in the hjb-variants arm alone")
     p.add_argument("--sb3-tasks", nargs="*", default=list(SB3_TASKS), help="the tasks sb3-ppo runs on")
     p.add_argument("--seeds", nargs="+", type=int, default=list(range(1, 11)))
     p.add_argument("--total-timesteps", type=int, default=1_000_000)
@@ -107,6 +117,8 @@ def parse_args(argv=None):
     unknown = [t for t in (*args.tasks, *args.sb3_tasks, *args.lambda_tasks) if t not in TASKS]
     if unknown:
         p.error(f"unknown task {unknown[0]}; pick from {', '.join(TASKS)}")
+    if args.engine == "hjbppo" and "hjb-variants" in args.arms and set(args.variants) & set(TERM_VARIANTS):
+        p.error("the hjb-variants arm runs on --engine batched (its variants are batched.py's); drop --engine hjbppo")
     if any(f <= 0 for f in args.lambda_factors):
         p.error("--lambda-factors must be > 0 (lambda 0 is the ppo variant)")
     return args
@@ -136,7 +148,7 @@ def grid(args):
     (those without eval.json), so what is done is never redone. The study's jobs come first, then the
     lambda-sensitivity ones, then each arm's."""
     cells = [(task, variant, None, None) for task in args.tasks for variant in args.variants
-             if variant != "sb3-ppo" or task in args.sb3_tasks]
+             if variant not in TERM_VARIANTS and (variant != "sb3-ppo" or task in args.sb3_tasks)]
     jobs = jobs_of(cells, args.seeds, args) + jobs_of([(*c, None) for c in lambdas(args)], args.lambda_seeds, args)
     for arm in args.arms:
         jobs += jobs_of(arm_cells(args, arm), args.fresh_seeds if arm == "sb3-fresh" else args.seeds, args)

@@ -353,6 +353,25 @@ def test_lambda_runs_go_to_their_own_cells_and_into_the_summary(tmp_path):
     assert "Reacher-v4/hjbppo/lambda0.01 seeds 1 2 3 4 5" in summary  # planned by default, not run here
 
 
+def test_the_hjb_variants_arm_trains_its_variants_on_the_batched_engine_into_its_cells(tmp_path):
+    argv = ["--tasks", "Reacher-v4", "--variants", "two-sample", "--seeds", "1", "--total-timesteps", "2048",
+            "--results", str(tmp_path), "--lambda-tasks", "--arms", "hjb-variants"]
+    refused = sweep(*argv, "--engine", "hjbppo")
+    assert refused.returncode == 2 and "runs on --engine batched" in refused.stderr.splitlines()[-1]
+    proc = sweep(*argv, timeout=600)
+    assert proc.returncode == 0 and "1/1 jobs complete" in proc.stdout, proc.stdout + proc.stderr
+    with open(tmp_path / "hjb-variants" / "Reacher-v4" / "two-sample" / "seed1" / "config.json") as f:
+        args = json.load(f)["args"]
+    assert (args["hjb_variant"], args["hjb_form"], args["clip_grad"], args["lambda_hjb"]) == \
+        ("two-sample", "consistent", "apart", 1.0)
+    found, missing = runs.load_variants(str(tmp_path))
+    assert [g["seed"] for g in found["Reacher-v4", "two-sample"]] == [1] and "variance_share" in \
+        found["Reacher-v4", "two-sample"][0]["progress"]
+    import hjb_variants
+    import replicate
+    assert replicate.TERM_VARIANTS == hjb_variants.VARIANTS  # the sweep's names are the engine's
+
+
 def test_actor_share_is_what_the_joint_clip_leaves_the_actor():
     """The HJB term reaches only the critic, so the actor's gradient is the same in all three variants; the reported
     clipped actor RMS is what torch's clip_grad_norm_ over all parameters (update_networks' rule) leaves."""

@@ -1,17 +1,27 @@
 """The HJB term's research variants (benchmarks/hjb_variants.py) against the simulator itself."""
 import copy
+import json
 import os
+import signal
+import subprocess
 import sys
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
+import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
+sys.path.insert(0, ROOT)
+import batched  # noqa: E402
 import hjb_variants  # noqa: E402
+import hjbppo  # noqa: E402
 import lqr  # noqa: E402
+from test_batched import assert_logs_close, read_csv, run  # noqa: E402
+from test_hjbppo import assert_close_in_ulps  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*is out of date:DeprecationWarning")
 
@@ -148,11 +158,6 @@ def test_two_sample_mse_f_is_the_squared_mean_residual_and_one_sample_adds_its_v
     grad_x V, both forms) is a quadratic a + b z + c z^2 in the action's noise z, u = mu + sigma z; so E res = a + c
     and Var res = b^2 + 2 c^2 exactly. Over 400,000 draws, mean(res res') matches (E res)^2 and mean(res^2)
     (E res)^2 + Var res, within 5 standard errors."""
-    import torch
-
-    sys.path.insert(0, os.path.dirname(HERE))
-    import hjbppo
-
     p = np.array([[2.0, 0.3], [0.3, 1.0]])
     x, mu, sigma, gamma = np.array([0.7, -0.4]), -0.8, 0.6, 0.99
     ad, bd = lqr.zoh()
@@ -183,9 +188,6 @@ def test_action_sensitivity_is_the_spread_of_the_critic_over_next_states_of_samp
     a quadratic a + b z + c z^2 in the noise, so its standard deviation at a state is sqrt(b^2 + 2c^2) exactly. Over
     20,000 actions a state the measured spread matches it (2%), the states are the policy's own (every 10th of its
     rollout, in order), and a critic twice as steep is exactly twice as sensitive on the same samples."""
-    import torch
-
-    sys.path.insert(0, os.path.dirname(HERE))
     env_id = "benchmarks.lqr:LinearQuadratic-v0"
 
     class Linear:  # the policy: mean -k x, log sigma
@@ -214,3 +216,153 @@ def test_action_sensitivity_is_the_spread_of_the_critic_over_next_states_of_samp
     assert got["V"] == pytest.approx(np.mean(spreads), rel=0.02) and got["2V"] == pytest.approx(2 * got["V"], rel=1e-12)
     rollout = hjb_variants.policy_states(env_id, agent, states=4, every=10, seed=2)[1]
     assert all(np.array_equal(s["obs"], r["obs"]) for s, r in zip(saved, rollout))  # the same states, seeded
+
+
+# ----------------------------------------------------------------------------- the variants in the engine
+LQR = "benchmarks.lqr:LinearQuadratic-v0"
+
+
+def stacked_agent(env_id, seeds):
+    first = hjbppo.make_env(env_id)
+    torch.manual_seed(0)
+    return batched.StackedAgent([hjbppo.Agent(first.observation_space.shape[0], first.action_space.shape[0])
+                                 for _ in seeds]), first.action_space.shape[0]
+
+
+def rollout(env_id, variant, eps, seeds=(1, 2)):
+    """batched.collect_rollouts under the variant; two-sample's second actions get the main actions' noise."""
+    agent, _ = stacked_agent(env_id, seeds)
+    envs = [hjbppo.make_envs(hjbppo.parse_args(["--env-id", env_id, "--lambda-hjb", "0"])) for _ in seeds]
+    obs = np.stack([hjbppo.reset_envs(e, s) for e, s in zip(envs, seeds)])
+    spec = variant and hjb_variants.engine_state(variant, env_id, envs, seeds)
+    if variant == "two-sample":
+        spec["noise2"] = (agent.actor_logstd.exp()[:, None, None] * eps).detach().numpy()
+    return batched.collect_rollouts(envs, agent, obs, eps, variant=spec)
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v4", LQR])
+def test_a_variants_rollout_is_the_default_one_and_the_twin_repeats_the_envs_own_step(env_id):
+    """Each variant records beside the rollout and leaves it as it is: the same actions, observations, rewards and
+    episode ends, bit for bit. Two-sample's twin, given the main action's noise as its second action's, steps from
+    the copied state exactly as the env did (warm start included): next_obs2 = next_obs, rewards2 = rewards."""
+    _, act_dim = stacked_agent(env_id, (1, 2))
+    eps = torch.randn((2, 300, 1, act_dim), generator=torch.Generator().manual_seed(5))
+    default, obs, episodes = rollout(env_id, None, eps)
+    assert sum(map(len, episodes)) > 0  # the steps cross an episode's end (Hopper falls; the LQR truncates at 200)
+    for variant in hjb_variants.VARIANTS:
+        ours, ours_obs, ours_episodes = rollout(env_id, variant, eps)
+        assert ours_episodes == episodes and np.array_equal(ours_obs, obs)
+        for k, v in default.items():
+            assert np.array_equal(ours[k], v), (variant, k)
+        if variant == "two-sample":
+            assert np.array_equal(ours["next_obs2"], default["next_obs"])
+            assert np.array_equal(ours["rewards2"], default["rewards"])
+        if variant == "smooth-steps":
+            kept = ours["smooth"].mean()
+            assert kept == 1.0 if env_id == LQR else 0.0 < kept < 1.0  # Hopper: its contacts begin and end
+
+
+def minibatch(env_id, n=64, seed=0):
+    """A hand-made minibatch [1, n, ...] of the env's own transitions under random actions."""
+    env, rng = hjbppo.make_env(env_id), np.random.default_rng(seed)
+    obs, rows = env.reset(seed=seed)[0], []
+    for _ in range(n):
+        action = rng.uniform(env.action_space.low, env.action_space.high)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        rows.append((obs, next_obs, action, reward))
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    o, o2, a, r = (torch.tensor(np.array(c), dtype=torch.float32)[None] for c in zip(*rows))
+    return {"obs": o, "next_obs": o2, "actions": a, "rewards": r, "logprobs": torch.zeros(1, n),
+            "advantages": torch.randn(1, n, generator=torch.Generator().manual_seed(seed)), "returns": r * 10}
+
+
+def loss_and_grads(loss_fn, mb, args, env_id):
+    agent, _ = stacked_agent(env_id, (1,))
+    loss, parts, _ = loss_fn(agent, mb, args)
+    grads = torch.autograd.grad(loss.sum(), list(agent.parameters()))
+    return parts, dict(zip([n for n, _ in agent.named_parameters()], grads))
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v4", LQR])
+def test_a_variant_at_its_reduction_is_the_default_loss_and_gradient(env_id):
+    """Each variant's MSE_f where it must equal the finite difference's: simulator-drift given f = (x' - x) / dt,
+    two-sample given res' = res (its second step the first), smooth-steps with every step kept. Its value and
+    every parameter's gradient equal hjbppo.minibatch_loss's (consistent form, the same lambda), to float32
+    rounding; smooth-steps on half the steps is the mean of hjbppo.hjb_residual's squares over that half."""
+    args = hjbppo.parse_args(["--env-id", env_id, "--hjb-form", "consistent", "--lambda-hjb", "0.5"])
+    args.dt = hjbppo.make_env(env_id).unwrapped.dt
+    mb = minibatch(env_id)
+    n = mb["obs"].shape[1]
+    want, want_grads = loss_and_grads(hjbppo.minibatch_loss, mb, args, env_id)
+    reductions = {"simulator-drift": {"drift": (mb["next_obs"] - mb["obs"]) / args.dt},
+                  "two-sample": {"next_obs2": mb["next_obs"], "rewards2": mb["rewards"]},
+                  "smooth-steps": {"smooth": torch.ones(1, n)}}
+    for variant, extra in reductions.items():
+        args.hjb_variant = variant
+        got, grads = loss_and_grads(hjb_variants.minibatch_loss, {**mb, **extra}, args, env_id)
+        assert got.keys() == want.keys()
+        for k in want:
+            assert_close_in_ulps(got[k], want[k], 8, f"{variant} {k}")
+        scale = max(g.abs().max() for g in want_grads.values())
+        for name, g in want_grads.items():
+            assert_close_in_ulps(grads[name], g, 64, f"{variant} d/d{name}", scale=scale)
+    args.hjb_variant = "smooth-steps"
+    kept = torch.arange(n) % 2 == 0
+    got, _ = loss_and_grads(hjb_variants.minibatch_loss, {**mb, "smooth": kept[None].float()}, args, env_id)
+    agent, _ = stacked_agent(env_id, (1,))
+    x = mb["obs"][:, kept].requires_grad_(True)
+    res = hjbppo.hjb_residual(agent.value(x), x, mb["next_obs"][:, kept], mb["rewards"][:, kept], args.gamma,
+                              args.dt)["consistent"]
+    assert_close_in_ulps(got["mse_f"], res.pow(2).mean(-1).detach(), 8, "smooth-steps on half")
+    assert_close_in_ulps(got["mse_f_consistent"], want["mse_f_consistent"], 8, "the logged single-sample MSE_f")
+
+
+VARIANT_RUN = ["--env-id", "Hopper-v4", "--hjb-form", "consistent", "--clip-grad", "apart", "--num-steps", "256",
+               "--minibatch-size", "64", "--eval-episodes", "1"]
+
+
+@pytest.mark.parametrize("variant", hjb_variants.VARIANTS)
+def test_a_variants_batch_equals_its_seeds_trained_alone(tmp_path, variant):
+    """Whole processes, two updates: seeds 1 and 3 together, and each alone, log the same rows (the variant's
+    mechanism column too) to float32 rounding, the first rollout's episodes bit for bit; config.json records the
+    variant."""
+    argv = [*VARIANT_RUN, "--hjb-variant", variant, "--total-timesteps", "512"]
+    batch = run(os.path.join(HERE, "batched.py"), "--seeds", "1", "3", "--run-dir", str(tmp_path / "batch"), *argv)
+    assert batch.returncode == 0, batch.stderr
+    for seed in ("1", "3"):
+        alone = run(os.path.join(HERE, "batched.py"), "--seeds", seed, "--run-dir", str(tmp_path / seed), *argv)
+        assert alone.returncode == 0, alone.stderr
+        ours, theirs = (read_csv(d / f"seed{seed}" / "progress.csv") for d in (tmp_path / "batch", tmp_path / seed))
+        assert hjb_variants.COLUMNS[variant][0] in ours[0]
+        assert_logs_close(ours, theirs, rtol=1e-3)
+        ep_ours, ep_theirs = (read_csv(d / f"seed{seed}" / "episodes.csv")
+                              for d in (tmp_path / "batch", tmp_path / seed))
+        first = [e for e in ep_theirs if int(e["global_step"]) <= 256]
+        assert ep_ours[:len(first)] == first  # the first rollout bit for bit; then the batch's kernels round apart
+        assert_logs_close(ep_ours, ep_theirs, rtol=1e-3)
+        config = json.loads((tmp_path / "batch" / f"seed{seed}" / "config.json").read_text())
+        assert config["args"]["hjb_variant"] == variant
+
+
+def test_a_killed_two_sample_batch_resumes_exactly_and_a_resume_without_the_variant_is_refused(tmp_path):
+    """SIGKILL after update 3 of 6 (checkpoints every update), then the same command: every row but the timing
+    equals the uninterrupted run's exactly, the second actions' generators restored with the rest."""
+    argv = [*VARIANT_RUN, "--hjb-variant", "two-sample", "--total-timesteps", "1536", "--checkpoint-every", "1"]
+    straight = run(os.path.join(HERE, "batched.py"), "--seeds", "2", "--run-dir", str(tmp_path / "a"), *argv)
+    assert straight.returncode == 0, straight.stderr
+    cmd = [sys.executable, os.path.join(HERE, "batched.py"), "--seeds", "2", "--run-dir", str(tmp_path / "b"), *argv]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for line in proc.stdout:
+        if line.startswith("update 4/"):
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait()
+    without = run(os.path.join(HERE, "batched.py"), "--seeds", "2", "--run-dir", str(tmp_path / "b"),
+                  *argv[:argv.index("--hjb-variant")], *argv[argv.index("--hjb-variant") + 2:])
+    assert without.returncode == 2 and "--hjb-variant None contradicts the checkpoint's two-sample" in without.stderr
+    resumed = run(*cmd[1:])
+    assert resumed.returncode == 0 and "resuming" in resumed.stdout, resumed.stderr
+    timing = {"sps", "rollout_s", "update_s"}
+    a, b = (read_csv(d / "seed2" / "progress.csv") for d in (tmp_path / "a", tmp_path / "b"))
+    assert [{k: v for k, v in r.items() if k not in timing} for r in b] == \
+        [{k: v for k, v in r.items() if k not in timing} for r in a] and len(a) == 6

@@ -1,5 +1,6 @@
 """The study's rules as data: the claims and the verdict rule, the tie rule, and each arm's rules, fixed before its
 runs, with the text summary.md quotes (a rule keeps the text it was committed with). Also the constants they name."""
+from replicate import ARMS
 from replicate import parse_args as study_args
 
 # The paper's claim per task and the metric that tests it: "significant" and "slight improvement" the final return,
@@ -186,8 +187,7 @@ EARLY_DIP_RULE = (
     "(two-sided) against PPO of the same clip; *fewer dips* or *more dips* where p < 0.05.")
 
 
-VARIANT_TASKS = ("Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Reacher-v4")
-VARIANT_ARMS = ("simulator-drift", "two-sample", "smooth-steps")
+VARIANT_TASKS, VARIANT_ARMS = ARMS["hjb-variants"]["tasks"], ARMS["hjb-variants"]["variants"]
 VARIANT_SEEDS = tuple(range(1, 11))
 VARIANT_RULES = [
     "Rules (fixed before any run of the arm). The question: with the gradient clip apart, HJBPPO still ends below "
