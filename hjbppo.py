@@ -326,12 +326,14 @@ def parse_args(argv=None):
     given = vars(p.parse_args(argv))
     args = argparse.Namespace(**{**defaults, **given})
     if args.resume:  # the arguments the run was last started with (its config.json); only --total-timesteps may change
-        args.resume = args.resume if os.path.isdir(args.resume) else os.path.dirname(args.resume) or "."
+        if os.path.basename(args.resume) == "checkpoint.pt":  # its run; any other path is a run directory or refused
+            args.resume = os.path.dirname(args.resume) or "."
         try:
             with open(os.path.join(args.resume, "config.json")) as f:
-                saved = json.load(f)["args"]
+                if not set(defaults) <= set(saved := json.load(f)["args"]):  # every flag's value, or no run's config
+                    raise KeyError(min(set(defaults) - set(saved)))
         except (OSError, ValueError, KeyError, TypeError) as e:
-            fail(f"cannot read {args.resume}/config.json ({type(e).__name__}); pass a run directory this program wrote")
+            fail(f"cannot read {args.resume}/config.json ({type(e).__name__} {e}); pass a run this program wrote")
         for k, v in given.items():
             if k not in ("resume", "total_timesteps") and saved.get(k) != v:
                 fail(f"--{k.replace('_', '-')} {v} contradicts the resumed run's {saved.get(k)}; drop the flag")
@@ -367,7 +369,7 @@ def check_args(args):
         if not ok:
             fail(f"--{name.replace('_', '-')} must {rule}, got {getattr(args, name)}")
     if args.run_name is not None and not args.resume and os.path.exists(os.path.join(args.run_dir, args.run_name)):
-        fail(f"{os.path.join(args.run_dir, args.run_name)} exists; pick another --run-name or --resume it")
+        fail(f"{os.path.join(args.run_dir, args.run_name)} exists; pick another --run-name, or --resume it")
     return args
 
 def check_machine(args):  # what the machine must offer (device, renderer), checked before anything is written
@@ -376,7 +378,7 @@ def check_machine(args):  # what the machine must offer (device, renderer), chec
     except Exception as e:  # an unknown device string, or a torch built without that backend
         fail(f"--device {args.device} is not usable here ({str(e).splitlines()[0]}); use --device cpu")
     if args.track and not importlib.util.find_spec("wandb"):
-        fail("--track needs wandb, which is not installed: pip install -r requirements-extras.txt, or drop --track")
+        fail("--track needs wandb: pip install -r requirements-extras.txt" + ", or drop --track" * (not args.resume))
     if args.capture_video:  # the renderer, tried now rather than once training has ended
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless MuJoCo; read when mujoco is first imported
         try:
@@ -399,10 +401,9 @@ def make_env(env_id, **kwargs):
     quiet_libraries()
     try:
         env = gym.make(env_id, **kwargs)
-    except gym.error.DependencyNotInstalled as e:
-        fail(f"{env_id} needs a package that is not installed: {e}")
-    except gym.error.Error as e:
-        fail(f"unknown environment {env_id!r} ({e}); pass a registered Gymnasium id, e.g. Reacher-v4")
+    except (gym.error.Error, ImportError) as e:  # a package the env needs; an unknown id; a module:Env's module missing
+        fail(f"{env_id} needs a package that is not installed: {e}" if isinstance(e, gym.error.DependencyNotInstalled)
+             else f"unknown environment {env_id!r} ({e}); pass a registered Gymnasium id, e.g. Reacher-v4")
     for name, space in (("action", env.action_space), ("observation", env.observation_space)):
         if not isinstance(space, gym.spaces.Box):
             fail(f"{env_id} has a {type(space).__name__} {name} space; a Gaussian policy needs a continuous (Box) one")
@@ -464,9 +465,9 @@ def restore_envs(envs, state, seed):  # envs_state's inverse; returns the obs to
         for layer, saved in zip(env_layers(env), layers, strict=True):
             for k, v in saved.items():
                 if type(now := getattr(layer, k)).__name__ == "MjData":
-                    now.time = v.pop("time")
+                    now.time = v["time"]  # the state is read, not consumed: it may be restored again
                     for a, x in v.items():  # those of another size (contacts, constraints) are redone each step
-                        if (array := getattr(now, a)).shape == x.shape:
+                        if a != "time" and (array := getattr(now, a)).shape == x.shape:
                             array[...] = x
                 elif isinstance(now, np.random.Generator):
                     now.bit_generator.state = v
@@ -518,19 +519,16 @@ def open_run(args, envs, agent, optimizer):  # directory, logs, counters, signal
            "recent_returns": deque(maxlen=50), "envs": envs, "agent": agent, "optimizer": optimizer,
            "stop": threading.Event()}
     if args.resume:  # all that checkpoint() saved, once no other process trains the run
-        run["lock"] = lock_run_dir(args.resume)
-        ckpt = load_file(args.resume, need="checkpoint")
-        agent.load_state_dict(ckpt["agent"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        run.update({k: ckpt[k] for k in ("update", "global_step")}, dir=args.resume)
-        finished = run["update"] == run["num_updates"] and os.path.exists(os.path.join(args.resume, "eval.json"))
-        if run["update"] > run["num_updates"] or finished:
-            fail(f"{args.resume} has trained {run['global_step']} steps; pass a larger --total-timesteps, or --eval it")
+        for locked in (False, True):  # checked first, so a refused resume writes nothing; read again under the lock
+            run["lock"], ckpt = locked and lock_run_dir(args.resume), load_file(args.resume, need="checkpoint")
+            run.update({k: ckpt[k] for k in ("update", "global_step")}, dir=args.resume)
+            finished = run["update"] == run["num_updates"] and os.path.exists(os.path.join(args.resume, "eval.json"))
+            if run["update"] > run["num_updates"] or finished:
+                fail(f"{args.resume} has trained {run['global_step']} steps; pass more --total-timesteps, or --eval it")
+        agent.load_state_dict(ckpt["agent"]), optimizer.load_state_dict(ckpt["optimizer"])
         run["recent_returns"].extend(ckpt["recent_returns"])
         run["obs"] = restore_envs(envs, ckpt["envs"], args.seed + run["global_step"])
-        rng = ckpt["rng"]
-        random.setstate(rng["python"])
-        np.random.set_state(rng["numpy"])
+        random.setstate((rng := ckpt["rng"])["python"]), np.random.set_state(rng["numpy"])
         torch.set_rng_state(rng["torch"])
         if "device" in rng:
             torch.cuda.set_rng_state(rng["device"], agent.obs_mean.device)
@@ -562,7 +560,10 @@ def make_run_dir(path, flag, program=f"{PROGRAM}.py"):
     return path
 
 def lock_run_dir(path, name="run.lock", program=f"{PROGRAM}.py"):  # one trainer per run directory: a POSIX lock,
-    lock = open(os.path.join(path, name), "a+")  # the process's own, freed when it ends, however (no stale lock)
+    try:  # the process's own, freed when it ends, however (no stale lock)
+        lock = open(os.path.join(path, name), "a+")
+    except OSError as e:  # a read-only directory: nothing can be trained in it
+        fail(f"{path} cannot be trained in ({e.strerror}); --resume a writable copy", program=program)
     try:
         fcntl.lockf(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except (BlockingIOError, PermissionError):
@@ -573,9 +574,8 @@ def lock_run_dir(path, name="run.lock", program=f"{PROGRAM}.py"):  # one trainer
     return lock
 
 def open_logs(run, args, engine, resumed):  # config.json (with a record of every resume), TensorBoard and the CSVs
-    old = json.load(open(os.path.join(run["dir"], "config.json"))) if resumed else {}
-    if resumed:
-        trim_logs(run["dir"], run["update"], run["global_step"])
+    if old := json.load(open(os.path.join(run["dir"], "config.json"))) if resumed else {}:  # a resume's: its record
+        trim_logs(run["dir"], run["update"], run["global_step"])  # and the rows past the checkpoint go
     config = {"args": vars(args), "engine": engine, "env_version": args.env_id[-2:]}  # a resume may extend the run
     config.update(dt=args.dt, lambda_hjb=args.lambda_hjb)  # HJBPPO
     config["versions"] = {"python": sys.version.split()[0], "cpu": torch.backends.cpu.get_cpu_capability(),
@@ -690,8 +690,7 @@ def close_files(run, after_error=False):
 def close_run(run, args, agent, obs):  # model.pt and the evaluation; after a signal, a checkpoint and exit
     if run["stop"].is_set():
         checkpoint(run, args, obs)  # still under our handler: a second signal now exits, the old checkpoint intact
-        for signum in (signal.SIGINT, signal.SIGTERM):  # then exit 128 + n even if one lands in Python's shutdown
-            signal.signal(signum, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN), signal.signal(signal.SIGTERM, signal.SIG_IGN)  # then exit 128 + n
         close_files(run)
         resume = shlex.join([sys.executable, os.path.relpath(__file__), "--resume", run["dir"]])
         print(f"interrupted at update {run['update']}/{run['num_updates']}; checkpoint in {run['dir']}/checkpoint.pt"
@@ -712,6 +711,8 @@ def load_file(path, need):  # a checkpoint (need="checkpoint"), or a model or ch
     try:
         data = torch.load(file, map_location="cpu", weights_only=True)
     except Exception as e:  # any way a file can fail to load (missing, truncated, not a torch file) is one error
+        if need == "checkpoint" and not os.path.exists(file) and os.path.exists(os.path.join(path, "config.json")):
+            fail(f"{path} has no checkpoint: it stopped before its first; remove it and start the run again")
         fail(f"cannot read {file} ({type(e).__name__}); pass a run directory or its checkpoint.pt / model.pt")
     ours = isinstance(data, dict) and data.get("format") == FORMAT  # and a checkpoint of this program and version:
     if not ours or need == "checkpoint" and ("optimizer" not in data or data.get("columns") != list(PROGRESS_COLUMNS)

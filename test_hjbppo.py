@@ -809,8 +809,7 @@ def test_bad_machine_one_line_error_exit_2_nothing_written(tmp_path, capsys, mon
     with pytest.raises(SystemExit) as exc:
         hjbppo.parse_args(["--track", "--run-dir", str(tmp_path / "runs")])
     assert exc.value.code == 2 and capsys.readouterr().err == (
-        "hjbppo.py: error: --track needs wandb, which is not installed: pip install -r requirements-extras.txt, or "
-        "drop --track\n")
+        "hjbppo.py: error: --track needs wandb: pip install -r requirements-extras.txt, or drop --track\n")
     assert sorted(os.listdir(tmp_path)) == ["a_file"]
 
 
@@ -836,6 +835,36 @@ def test_track_mirrors_the_logs_to_an_offline_wandb_run_that_a_resume_continues(
     for row in read_csv(run / "progress.csv"):  # updates 1-2 in the first W&B session, 3-4 in the resumed one
         assert str(np.float32(row["mse_u"])).encode() in logged[int(row["update"]) > 2], row  # float32, as TensorBoard
 
+
+def test_a_sigkilled_tracked_run_keeps_every_update_in_tensorboard_and_wandb_only_the_resumed_ones(tmp_path):
+    """docs/usage.md's statement of what W&B loses, offline: the segment a SIGKILL ends leaves W&B nothing (its
+    .wandb file holds only its header; W&B's service had it buffered), so W&B's history holds the updates after the
+    checkpoint, from the resumed segment; TensorBoard's events and progress.csv hold every update once."""
+    argv = [sys.executable, os.path.join(HERE, "hjbppo.py"), "--env-id", "Pendulum-v1", "--lambda-hjb", "1",
+            "--num-steps", "64", "--minibatch-size", "64", "--update-epochs", "1", "--eval-episodes", "1",
+            "--checkpoint-every", "1", "--total-timesteps", "384", "--track", "--run-dir", "runs", "--run-name", "r"]
+    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
+    proc = subprocess.Popen(argv, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for line in proc.stdout:
+        if line.startswith("update 4/"):  # update 4 logged: the checkpoint holds update 3 or 4
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait()
+    again = subprocess.run([*argv[:2], "--resume", str(tmp_path / "runs" / "r")], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    resumed_at = int(re.search(r"resuming \S+ at update (\d+)", again.stdout).group(1))
+    killed, resumed = (b"".join(f.read_bytes() for f in d.glob("*.wandb"))
+                       for d in sorted((tmp_path / "wandb").glob("offline-run-*")))
+    assert len(killed) == 7 and b"losses/mse_u" not in killed
+    rows = read_csv(tmp_path / "runs" / "r" / "progress.csv")
+    assert [int(r["update"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    for row in rows:
+        assert (str(np.float32(row["mse_u"])).encode() in resumed) == (int(row["update"]) > resumed_at), row
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    events = EventAccumulator(str(tmp_path / "runs" / "r"))
+    events.Reload()
+    assert [e.step for e in events.Scalars("losses/mse_u")] == [int(r["global_step"]) for r in rows]
 
 
 
@@ -1291,7 +1320,7 @@ def test_resume_refuses_in_one_line_what_it_cannot_continue(tmp_path, capsys):
         assert exc.value.code == 2 and len(errors) == 1, errors
         return errors[0]
     run = hjbppo.train(run_args(tmp_path, "--total-timesteps", "512", "--run-name", "r"))  # 4 updates, finished
-    finished = "has trained 512 steps; pass a larger --total-timesteps, or --eval it"
+    finished = "has trained 512 steps; pass more --total-timesteps, or --eval it"
     assert finished in refused("--resume", run)
     assert finished in refused("--resume", run, "--total-timesteps", "256")
     os.remove(os.path.join(run, "eval.json"))  # as if killed after its last checkpoint
@@ -1302,7 +1331,7 @@ def test_resume_refuses_in_one_line_what_it_cannot_continue(tmp_path, capsys):
     assert other in refused("--resume", run)
     torch.save({**ckpt, "columns": ckpt["columns"][:5]}, os.path.join(run, "checkpoint.pt"))  # another program's
     assert other in refused("--resume", run)
-    assert "config.json (FileNotFoundError)" in refused("--resume", str(tmp_path))  # not a run directory
+    assert "config.json (FileNotFoundError" in refused("--resume", str(tmp_path))  # not a run directory
     assert not os.path.exists(os.path.join(run, "eval.json")) and len(read_csv(os.path.join(run, "progress.csv"))) == 4
 
 

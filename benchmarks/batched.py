@@ -14,14 +14,14 @@ per seed exactly.
 Each seed writes DIR/seed<k>/ as hjbppo.py writes a run (config.json naming this engine, progress.csv, episodes.csv,
 TensorBoard events, model.pt that `hjbppo.py --eval` reads, eval.json). Its timing columns are the batch's time
 divided by K: the cost of one seed. The batch has one checkpoint, DIR/checkpoint_seeds<k1-k2-...>.pt (other batches
-may share DIR); running the same command again
-resumes it (or, when every seed has eval.json, does nothing). A seed whose loss becomes non-finite stops logging and
-is reported by seed; the others train on, and the exit status is 1.
+may share DIR); running the same command again resumes it (or, when every seed has eval.json, does nothing). A seed
+whose loss becomes non-finite stops logging and is reported by seed; the others train on, and the exit status is 1.
 """
 import argparse
 import contextlib
 import copy
 import io
+import json
 import math
 import os
 import shlex
@@ -156,12 +156,8 @@ def make_optimizer(agent, args):
         K = params[0].shape[0]
         flat = nn.Parameter(torch.cat([p.detach().reshape(K, -1) for p in params], 1))
         flat.grad = torch.zeros_like(flat)
-        offset = 0
-        for p in params:
-            n = p[0].numel()
-            p.data = flat.data[:, offset:offset + n].view_as(p)
-            p.grad = flat.grad[:, offset:offset + n].view_as(p)
-            offset += n
+        for p, data, grad in zip(params, *(t.split([q[0].numel() for q in params], 1) for t in (flat.data, flat.grad))):
+            p.data, p.grad = data.view_as(p), grad.view_as(p)
         groups.append({"params": [flat], "lr": lr})
     return torch.optim.Adam(groups, eps=1e-5, fused=agent.obs_mean.device.type in ("cpu", "cuda"))
 
@@ -243,6 +239,9 @@ def update_networks(agent, optimizer, batch, perms, args):
 # ----------------------------------------------------------------------------- the batch run
 def train(ours, seed_args):
     if all(os.path.exists(os.path.join(seed_dir(ours, a.seed), "eval.json")) for a in seed_args):
+        for a in seed_args:  # a flag that contradicts the finished runs is refused, as on a resume
+            with open(os.path.join(seed_dir(ours, a.seed), "config.json")) as f:  # written whole, before eval.json
+                check_flags(json.load(f)["args"], a, f.name)
         print(f"{ours.run_dir}: every seed has finished (eval.json); nothing to do")
         return [seed_dir(ours, a.seed) for a in seed_args]
     args = seed_args[0]
@@ -314,11 +313,15 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators, variant=None
     batch_run = {"update": 0, "global_step": 0, "num_updates": args.total_timesteps // (args.num_steps * args.num_envs),
                  "stop": threading.Event(), "agent": agent, "optimizer": optimizer, "runs": [], "failed": {},
                  "second_generators": variant["generators"] if variant else []}
-    ckpt = None
+    resuming = os.path.exists(path)
+    for a in seed_args:  # the refusals first, before anything is created or locked: a refused batch writes nothing
+        if not resuming and os.path.exists(seed_dir(ours, a.seed)):
+            fail(f"{seed_dir(ours, a.seed)} exists but {path} does not; pick another --run-dir or remove it")
+    ckpt = load_checkpoint(path, ours, seed_args) if resuming else None  # its checks; loaded again under the lock
     if not os.path.isdir(ours.run_dir):
         hjbppo.make_run_dir(ours.run_dir, "--run-dir", program="batched.py")
     batch_run["lock"] = hjbppo.lock_run_dir(ours.run_dir, os.path.basename(path)[:-3] + ".lock", "batched.py")
-    if os.path.exists(path):
+    if resuming:
         ckpt = load_checkpoint(path, ours, seed_args)
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -337,8 +340,6 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators, variant=None
                "columns": (*hjbppo.PROGRESS_COLUMNS, *hjb_variants.COLUMNS.get(ours.hjb_variant, ()))}
         if ckpt:
             run["recent_returns"].extend(ckpt["recent_returns"][k])
-        elif os.path.exists(run["dir"]):
-            fail(f"{run['dir']} exists but {path} does not; pick another --run-dir or remove it")
         else:
             hjbppo.make_run_dir(run["dir"], "--run-dir", program="batched.py")
         run["lock"] = hjbppo.lock_run_dir(run["dir"], program="batched.py")  # also against hjbppo.py and other batches
@@ -395,18 +396,20 @@ def load_checkpoint(path, ours, seed_args):
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated, or not a torch file
         fail(f"cannot read {path} ({type(e).__name__}); remove it to start the batch over")
-    if isinstance(ckpt, dict) and ckpt.get("format") in ("hjbppo-batched-1", "hjbppo-batched-2"):
-        fail(f"{path} is an earlier batched.py's checkpoint, without the envs' state that this one restores; "
-             "resume it with the version that wrote it, or remove it to start the batch over")
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        fail(f"{path} is not a batched.py checkpoint; pick another --run-dir")
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:  # another program's, or an earlier batched.py's
+        fail(f"{path} is not a checkpoint of this batched.py; resume it with the program that wrote it, or remove it")
     if ckpt["seeds"] != ours.seeds:
         fail(f"{path} holds seeds {ckpt['seeds']}, not {ours.seeds}; pass --seeds {' '.join(map(str, ckpt['seeds']))}")
     for saved, a in zip(ckpt["args"], seed_args):
-        for k in sorted(set(vars(a)) | set(saved)):  # --hjb-variant is in one of them only where it is given
-            if k not in ("total_timesteps", "dt") and saved.get(k) != (v := getattr(a, k, None)):
-                fail(f"--{k.replace('_', '-')} {v} contradicts the checkpoint's {saved.get(k)}; pass the batch's flags")
+        check_flags(saved, a, "the checkpoint")
     return ckpt
+
+
+def check_flags(saved, a, where):
+    """A seed's flags against those it was trained with (where: the checkpoint, or a finished seed's config.json)."""
+    for k in sorted(set(vars(a)) | set(saved)):  # --hjb-variant is in one of them only where it is given
+        if k not in ("total_timesteps", "dt", "run_dir") and saved.get(k) != (v := getattr(a, k, None)):  # it may move
+            fail(f"--{k.replace('_', '-')} {v} contradicts {where}'s {saved.get(k)}; pass the batch's flags")
 
 
 def close_batch(batch_run, ours, seed_args, agent, template, failed):
@@ -414,8 +417,7 @@ def close_batch(batch_run, ours, seed_args, agent, template, failed):
     runs = batch_run["runs"]
     if batch_run["stop"].is_set():
         checkpoint(batch_run, ours, seed_args)  # then exit 128 + n even if a signal lands in Python's shutdown
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN), signal.signal(signal.SIGTERM, signal.SIG_IGN)
         for run in runs:
             hjbppo.close_files(run)
         resume = shlex.join([sys.executable, os.path.relpath(__file__), *sys.argv[1:]])
@@ -428,8 +430,8 @@ def close_batch(batch_run, ours, seed_args, agent, template, failed):
             if a.save_model:
                 hjbppo.save_file(os.path.join(run["dir"], "model.pt"),
                                  {"format": hjbppo.FORMAT, "args": vars(a), "agent": seed_agent.state_dict()})
-            result = hjbppo.write_eval(run["dir"], hjbppo.evaluate(seed_agent, a.env_id, a.eval_episodes, a.seed),
-                                       a.seed)
+            returns = hjbppo.evaluate(seed_agent, a.env_id, a.eval_episodes, a.seed)
+            result = hjbppo.write_eval(run["dir"], returns, a.seed)
             run["writer"].add_scalar("eval/mean_return", result["mean"], run["global_step"])
             print(f"seed {a.seed}: deterministic eval over {result['episodes']} episodes: {result['mean']:.2f} +- "
                   f"{result['std']:.2f}; results in {run['dir']}")

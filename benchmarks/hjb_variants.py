@@ -14,15 +14,21 @@ consistent form of eq. (6): simulator-drift (f as above), two-sample (mean(res *
 generator of its own, stepped from a copy of the state: the main trajectory and its draws are the default's) and
 smooth-steps (MSE_f over the steps where Theorem 1's assumptions hold). What each needs is recorded during the
 rollout (before_step) beside next_obs; minibatch_loss swaps it into the loss.
+
+    python benchmarks/hjb_variants.py [--results results]    # rule 4's action sensitivity of the finished runs
 """
 import argparse
+import json
 import math
+import os
+import sys
 
 import mujoco
 import numpy as np
 import torch
 
-import hjbppo  # noqa: E402  (the repository root on the path: batched.py puts it there)
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import hjbppo  # noqa: E402
 
 VARIANTS = ("simulator-drift", "two-sample", "smooth-steps")
 RECORDS = ("drift", "next_obs2", "rewards2", "smooth")  # what the variants record of each step, beside next_obs
@@ -278,3 +284,60 @@ def minibatch_loss(agent, mb, args):
         mse_f = (squared * mb["smooth"]).sum(-1) / mb["smooth"].sum(-1).clamp(min=1)
     parts["mse_f"] = mse_f.detach()
     return loss + args.lambda_hjb * mse_f, parts, new_logprob
+
+
+# ----------------------------------------------------------------------------- rule 4's action sensitivity, per run
+def load_agent(run_dir):
+    """A finished run's agent (model.pt) and its env id."""
+    data = hjbppo.load_file(run_dir, need="model")
+    env = hjbppo.make_env(data["args"]["env_id"])
+    agent = hjbppo.Agent(env.observation_space.shape[0], env.action_space.shape[0], data["args"]["norm_obs"])
+    agent.load_state_dict(data["agent"])
+    return agent, data["args"]["env_id"]
+
+
+def critic(agent):
+    return lambda x: agent.value(torch.as_tensor(x)).detach().numpy().astype(np.float64)
+
+
+def write_sensitivity(run_dir, ppo_dir):
+    """RUN/action_sensitivity.json: rule 4's spread of the run's critic and of the same seed's PPO critic over the
+    next states of its own policy's sampled actions, and their ratio."""
+    agent, env_id = load_agent(run_dir)
+    envs, saved = policy_states(env_id, agent)
+    with torch.no_grad():
+        spread = action_sensitivity(envs, saved, agent, {"critic": critic(agent),
+                                                         "ppo": critic(load_agent(ppo_dir)[0])})
+    result = {**spread, "relative": spread["critic"] / spread["ppo"], "states": len(saved), "actions": 32,
+              "ppo_run": os.path.relpath(ppo_dir, run_dir)}
+    hjbppo.save_file(os.path.join(run_dir, "action_sensitivity.json"), json.dumps(result, indent=2).encode())
+    return result
+
+
+def sensitivity_runs(results):
+    """(run, PPO run of its seed) for rule 4: every hjb-variants run and its clip-apart comparators (PPO's own too)."""
+    from replicate import ARMS, run_dir_of
+
+    spec = ARMS["hjb-variants"]
+    for task in spec["tasks"]:
+        for seed in range(1, 11):
+            ppo = run_dir_of(results, task, "ppo", seed, arm="clip-apart")
+            yield from ((run_dir_of(results, task, v, seed, arm=arm), ppo) for v, arm in (
+                *((v, "hjb-variants") for v in spec["variants"]), ("hjbppo-consistent", "clip-apart"),
+                ("ppo", "clip-apart")))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description="Rule 4's action sensitivity of every finished hjb-variants run and its "
+                                "comparators, into each run's action_sensitivity.json (one that has it is skipped)")
+    p.add_argument("--results", default="results")
+    args = p.parse_args(argv)
+    for run_dir, ppo_dir in sensitivity_runs(args.results):
+        done = all(os.path.exists(os.path.join(d, "eval.json")) for d in (run_dir, ppo_dir))
+        if done and not os.path.exists(os.path.join(run_dir, "action_sensitivity.json")):
+            print(f"{run_dir}: relative to PPO's critic {write_sensitivity(run_dir, ppo_dir)['relative']:.3f}",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -2,8 +2,10 @@
 
     python benchmarks/lqr_study.py [--seeds 1 2 3 4 5] [--total-timesteps 300000] [--workers 2]
 
-Trains the three variants (lambda_HJB = 1 for both HJB forms; the LQR is not in the paper's Table 2) into
-results/lqr/<variant>/seed<k>/ (a finished run is skipped, an unfinished one starts over: runs are short), then
+Trains the three variants (lambda_HJB = 1 for both HJB forms; the LQR is not in the paper's Table 2), and the HJB
+term's three variants (benchmarks/hjb_variants.py: hjbppo-consistent's flags with batched.py --hjb-variant, the seeds
+in one batch; rule 5 of analysis/rules.py VARIANT_RULES) into results/lqr/<variant>/seed<k>/ (a finished run is
+skipped, an unfinished one starts over: runs are short), then
 compares each trained critic V(x), on a 7 x 7 grid of start states, with
   - V^pi: the Monte Carlo discounted return of the run's own (stochastic) policy from those states, 100 rollouts
     of 1000 steps each (gamma^1000 < 5e-5; the env's 200-step truncation is bootstrapped by PPO, so the critic
@@ -29,12 +31,14 @@ import torch  # noqa: E402
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path[:0] = [HERE, ROOT]
+import hjb_variants  # noqa: E402
 import hjbppo  # noqa: E402
 import lqr  # noqa: E402
 
 ENV_ID = "benchmarks.lqr:LinearQuadratic-v0"
 VARIANTS = {"ppo": ["--lambda-hjb", "0"], "hjbppo": ["--lambda-hjb", "1.0"],
             "hjbppo-consistent": ["--lambda-hjb", "1.0", "--hjb-form", "consistent"]}
+TERM_VARIANTS = {v: [*VARIANTS["hjbppo-consistent"], "--hjb-variant", v] for v in hjb_variants.VARIANTS}  # batched.py
 GAMMA, ROLLOUTS, HORIZON = 0.99, 100, 1000
 GRID = np.array([[a, b] for a in np.linspace(-1, 1, 7) for b in np.linspace(-1, 1, 7)])
 SLICE = np.stack([np.linspace(-1, 1, 21), np.zeros(21)], axis=1)
@@ -53,6 +57,21 @@ def train(variant, seed, total_timesteps, results):
     if proc.returncode != 0:
         raise SystemExit(f"{variant}/seed{seed} failed: {(proc.stdout + proc.stderr).strip().splitlines()[-1]}")
     return f"{variant}/seed{seed}: {proc.stdout.strip().splitlines()[-1]}"
+
+
+def train_batch(variant, seeds, total_timesteps, results):
+    """An HJB-term variant's seeds, one batched.py batch (its variants are the batched engine's)."""
+    cell = os.path.join(results, variant)
+    if all(os.path.exists(os.path.join(cell, f"seed{s}", "eval.json")) for s in seeds):
+        return f"{variant}: already finished"
+    shutil.rmtree(cell, ignore_errors=True)
+    cmd = [sys.executable, os.path.join(HERE, "batched.py"), "--seeds", *map(str, seeds), "--run-dir", cell,
+           "--env-id", ENV_ID, *TERM_VARIANTS[variant], "--total-timesteps", str(total_timesteps)]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    if proc.returncode != 0:
+        raise SystemExit(f"{variant} failed: {(proc.stdout + proc.stderr).strip().splitlines()[-1]}")
+    return f"{variant}: {proc.stdout.strip().splitlines()[-1]}"
 
 
 def load_agent(run_dir):
@@ -111,7 +130,7 @@ def analyse(results, seeds):
     p_paper, k_paper = lqr.value_paper(GAMMA)
     refs = {"V*_step": quadratic(p_step, GRID), "V*_paper": quadratic(p_paper, GRID)}
     rows, curves = {}, {}
-    for variant in VARIANTS:
+    for variant in (*VARIANTS, *TERM_VARIANTS):
         per_seed = []
         for seed in seeds:
             run_dir = os.path.join(results, variant, f"seed{seed}")
@@ -172,9 +191,10 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=os.cpu_count())
     args = p.parse_args(argv)
     with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:
-        for line in pool.map(lambda vs: train(*vs, args.total_timesteps, args.results),
-                             [(v, s) for s in args.seeds for v in VARIANTS]):
-            print(line, flush=True)
+        jobs = [pool.submit(train_batch, v, args.seeds, args.total_timesteps, args.results) for v in TERM_VARIANTS]
+        jobs += [pool.submit(train, v, s, args.total_timesteps, args.results) for s in args.seeds for v in VARIANTS]
+        for job in jobs:
+            print(job.result(), flush=True)
     write(args.results, *analyse(args.results, args.seeds))
 
 

@@ -354,22 +354,29 @@ def test_lambda_runs_go_to_their_own_cells_and_into_the_summary(tmp_path):
 
 
 def test_the_hjb_variants_arm_trains_its_variants_on_the_batched_engine_into_its_cells(tmp_path):
-    argv = ["--tasks", "Reacher-v4", "--variants", "two-sample", "--seeds", "1", "--total-timesteps", "2048",
-            "--results", str(tmp_path), "--lambda-tasks", "--arms", "hjb-variants"]
+    argv = ["--tasks", "Reacher-v4", "--variants", "two-sample", "ppo", "--seeds", "1", "--total-timesteps", "2048",
+            "--results", str(tmp_path), "--lambda-tasks", "--arms", "hjb-variants", "clip-apart"]
     refused = sweep(*argv, "--engine", "hjbppo")
     assert refused.returncode == 2 and "runs on --engine batched" in refused.stderr.splitlines()[-1]
     proc = sweep(*argv, timeout=600)
-    assert proc.returncode == 0 and "1/1 jobs complete" in proc.stdout, proc.stdout + proc.stderr
+    assert proc.returncode == 0 and "3/3 jobs complete" in proc.stdout, proc.stdout + proc.stderr  # + ppo twice
     with open(tmp_path / "hjb-variants" / "Reacher-v4" / "two-sample" / "seed1" / "config.json") as f:
         args = json.load(f)["args"]
     assert (args["hjb_variant"], args["hjb_form"], args["clip_grad"], args["lambda_hjb"]) == \
         ("two-sample", "consistent", "apart", 1.0)
-    found, missing = runs.load_variants(str(tmp_path))
-    assert [g["seed"] for g in found["Reacher-v4", "two-sample"]] == [1] and "variance_share" in \
-        found["Reacher-v4", "two-sample"][0]["progress"]
     import hjb_variants
     import replicate
     assert replicate.TERM_VARIANTS == hjb_variants.VARIANTS  # the sweep's names are the engine's
+    hjb_variants.main(["--results", str(tmp_path)])  # rule 4: the run and its seed's PPO run, against PPO's critic
+    variant = json.loads((tmp_path / "hjb-variants" / "Reacher-v4" / "two-sample" / "seed1" /
+                          "action_sensitivity.json").read_text())
+    ppo = json.loads((tmp_path / "clip-apart" / "Reacher-v4" / "ppo" / "seed1" / "action_sensitivity.json").read_text())
+    assert ppo["critic"] == ppo["ppo"] and ppo["relative"] == 1.0 and variant["critic"] != variant["ppo"]
+    assert variant["relative"] == variant["critic"] / variant["ppo"] and (variant["states"], variant["actions"]) == \
+        (100, 32)
+    found, _ = runs.load_variants(str(tmp_path))
+    (run,) = [runs.scores(r) for r in found["Reacher-v4", "two-sample"]]
+    assert run["seed"] == 1 and run["sensitivity"] == variant["relative"] and np.isfinite(run["variance_share"])
 
 
 def test_actor_share_is_what_the_joint_clip_leaves_the_actor():

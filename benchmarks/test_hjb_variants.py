@@ -366,3 +366,19 @@ def test_a_killed_two_sample_batch_resumes_exactly_and_a_resume_without_the_vari
     a, b = (read_csv(d / "seed2" / "progress.csv") for d in (tmp_path / "a", tmp_path / "b"))
     assert [{k: v for k, v in r.items() if k not in timing} for r in b] == \
         [{k: v for k, v in r.items() if k not in timing} for r in a] and len(a) == 6
+
+
+def test_the_variants_section_reports_rule_4_per_task_from_the_runs_scores(monkeypatch):
+    """The mechanism (a run's mean over updates, then over seeds) and the action sensitivity relative to PPO's critic
+    (the mean over seeds [min, max]), for each arm and for FD, from hand-made scores."""
+    from analysis import rules, stats, variants
+    monkeypatch.setattr(stats, "REPS", 50)
+
+    def cell(**extra):
+        return [{"seed": k, "final": float(k), "auc": float(k), **{n: f(k) for n, f in extra.items()}}
+                for k in rules.VARIANT_SEEDS]
+    apart = {("Hopper-v4", "hjbppo-consistent"): cell(sensitivity=lambda k: 0.1 * k), ("Hopper-v4", "ppo"): cell()}
+    hjb = {("Hopper-v4", "two-sample"): cell(variance_share=lambda k: 0.5 + 0.01 * k, sensitivity=lambda k: 1.0 + k)}
+    out = "\n".join(variants.variants_section(hjb, apart, []))
+    assert "| two-sample | Hopper-v4 | share of the one-sample MSE_f that is variance | 0.555 |" in out  # 0.5 + 0.055
+    assert "| Hopper-v4 | two-sample | 10 | 6.5 [2, 11] |" in out and "| Hopper-v4 | FD | 10 | 0.55 [0.1, 1] |" in out

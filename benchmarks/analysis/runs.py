@@ -73,6 +73,9 @@ def load_cells(results, cells, planned):
             runs.setdefault(key, []).append(
                 {"seed": seed, "progress": read_csv(os.path.join(d, "progress.csv")),
                  "episodes": read_csv(os.path.join(d, "episodes.csv")), "eval": ev["mean"]})
+            if os.path.exists(sensitivity := os.path.join(d, "action_sensitivity.json")):  # rule 4 of VARIANT_RULES
+                with open(sensitivity) as f:
+                    runs[key][-1]["sensitivity"] = json.load(f)["relative"]
     order = {key: i for i, (key, _) in enumerate(cells)}
     missing.sort(key=lambda m: (order[m[:-1]], m[-1]))
     return runs, missing
@@ -84,7 +87,8 @@ def scores(run):
     kl: the median over updates of approx_kl; ev: the mean explained variance of the second half of training;
     entropy_final, entropy_late: the policy's entropy at the last update and its mean over the second half;
     early: the dip test's drawdown over the first 40 updates (early_drawdown); and the mean over updates of each of
-    the HJB-term variants' mechanism columns a run logs (MECHANISM_COLUMNS)."""
+    the HJB-term variants' mechanism columns a run logs (MECHANISM_COLUMNS), and its action sensitivity relative to
+    PPO's critic where it has one (hjb_variants.py)."""
     ep, progress = run["episodes"], run["progress"]
     last = ep["global_step"] > progress["global_step"][-1] - LAST_STEPS
     late = progress["global_step"] > progress["global_step"][-1] / 2
@@ -94,7 +98,8 @@ def scores(run):
             "ev": float(np.nanmean(progress["explained_variance"][late])),
             "entropy_final": float(progress["entropy"][-1]), "entropy_late": float(np.mean(progress["entropy"][late])),
             "early": early_drawdown(run),
-            **{k: float(np.nanmean(progress[k])) for k in MECHANISM_COLUMNS if k in progress}}
+            **{k: float(np.nanmean(progress[k])) for k in MECHANISM_COLUMNS if k in progress},
+            **{k: run[k] for k in ("sensitivity",) if k in run}}
 
 
 def stability(run):

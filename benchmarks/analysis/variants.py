@@ -63,4 +63,13 @@ def variants_section(variants, apart, missing):
         out += ["", "The mechanism (rule 4), the mean over updates and seeds:", "", "| arm | task | quantity | value |",
                 "|---|---|---|---|"]
         out += [f"| {arm} | {task} | {MECHANISM[arm][1]} | {value:.3g} |" for arm, task, value in rows]
+    critics = [(arm, variants, (arm,)) for arm in VARIANT_ARMS] + [("FD", apart, ("hjbppo-consistent",))]
+    cells = [(task, name, grp) for task in VARIANT_TASKS for name, table, key in critics
+             if (grp := table.get((task, *key), [])) and all("sensitivity" in g for g in grp)]
+    if cells:
+        out += ["", "The critic's action sensitivity (rule 4) relative to PPO's critic of the same seed, the mean over "
+                "seeds [min, max]:", "", "| task | critic | seeds | relative sensitivity |", "|---|---|---|---|"]
+        out += [f"| {task} | {name} | {len(grp)} | {np.mean([g['sensitivity'] for g in grp]):.3g} "
+                f"[{min(g['sensitivity'] for g in grp):.3g}, {max(g['sensitivity'] for g in grp):.3g}] |"
+                for task, name, grp in cells]
     return out + missing_line("hjb-variant runs", missing)
