@@ -731,7 +731,8 @@ def test_deleting_the_hjbppo_lines_leaves_the_ppo_that_lambda_zero_runs(tmp_path
         assert open_text(tmp_path, "stripped", name) == open_text(tmp_path, "ref", name)
     proc = subprocess.run([sys.executable, os.path.join(HERE, "hjbppo.py"), "--resume", str(tmp_path / "stripped"),
                            "--total-timesteps", "4096"], capture_output=True, text=True, check=False)
-    assert proc.returncode == 2 and "is not a checkpoint of this program" in proc.stderr, proc.stderr  # one line
+    refused = "stripped/config.json (KeyError 'dt'); pass a run this program wrote"  # its flags lack the HJB term's
+    assert proc.returncode == 2 and refused in proc.stderr, proc.stderr  # one line
     assert proc.stderr.count("\n") == 1 and json.loads(open_text(tmp_path, "stripped", "config.json"))["engine"] == "ppo.py"
 
 

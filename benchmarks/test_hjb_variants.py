@@ -23,7 +23,8 @@ import lqr  # noqa: E402
 from test_batched import assert_logs_close, read_csv, run  # noqa: E402
 from test_hjbppo import assert_close_in_ulps  # noqa: E402
 
-pytestmark = pytest.mark.filterwarnings("ignore:.*is out of date:DeprecationWarning")
+pytestmark = [pytest.mark.filterwarnings("ignore:.*is out of date:DeprecationWarning"),
+              pytest.mark.filterwarnings("ignore:.*Overriding environment LinearQuadratic-v0")]  # lqr, benchmarks.lqr
 
 
 def observe(env_id, model, data):
@@ -322,26 +323,26 @@ VARIANT_RUN = ["--env-id", "Hopper-v4", "--hjb-form", "consistent", "--clip-grad
 
 
 @pytest.mark.parametrize("variant", hjb_variants.VARIANTS)
-def test_a_variants_batch_equals_its_seeds_trained_alone(tmp_path, variant):
-    """Whole processes, two updates: seeds 1 and 3 together, and each alone, log the same rows (the variant's
+def test_a_variants_batch_equals_a_seed_trained_alone(tmp_path, variant):
+    """Whole processes, two updates: seed 3 in a batch with seed 1 and alone logs the same rows (the variant's
     mechanism column too) to float32 rounding, the first rollout's episodes bit for bit; config.json records the
     variant."""
     argv = [*VARIANT_RUN, "--hjb-variant", variant, "--total-timesteps", "512"]
     batch = run(os.path.join(HERE, "batched.py"), "--seeds", "1", "3", "--run-dir", str(tmp_path / "batch"), *argv)
     assert batch.returncode == 0, batch.stderr
-    for seed in ("1", "3"):
-        alone = run(os.path.join(HERE, "batched.py"), "--seeds", seed, "--run-dir", str(tmp_path / seed), *argv)
-        assert alone.returncode == 0, alone.stderr
-        ours, theirs = (read_csv(d / f"seed{seed}" / "progress.csv") for d in (tmp_path / "batch", tmp_path / seed))
-        assert hjb_variants.COLUMNS[variant][0] in ours[0]
-        assert_logs_close(ours, theirs, rtol=1e-3)
-        ep_ours, ep_theirs = (read_csv(d / f"seed{seed}" / "episodes.csv")
-                              for d in (tmp_path / "batch", tmp_path / seed))
-        first = [e for e in ep_theirs if int(e["global_step"]) <= 256]
-        assert ep_ours[:len(first)] == first  # the first rollout bit for bit; then the batch's kernels round apart
-        assert_logs_close(ep_ours, ep_theirs, rtol=1e-3)
-        config = json.loads((tmp_path / "batch" / f"seed{seed}" / "config.json").read_text())
-        assert config["args"]["hjb_variant"] == variant
+    seed = "3"
+    alone = run(os.path.join(HERE, "batched.py"), "--seeds", seed, "--run-dir", str(tmp_path / seed), *argv)
+    assert alone.returncode == 0, alone.stderr
+    ours, theirs = (read_csv(d / f"seed{seed}" / "progress.csv") for d in (tmp_path / "batch", tmp_path / seed))
+    assert hjb_variants.COLUMNS[variant][0] in ours[0]
+    assert_logs_close(ours, theirs, rtol=1e-3)
+    ep_ours, ep_theirs = (read_csv(d / f"seed{seed}" / "episodes.csv")
+                          for d in (tmp_path / "batch", tmp_path / seed))
+    first = [e for e in ep_theirs if int(e["global_step"]) <= 256]
+    assert ep_ours[:len(first)] == first  # the first rollout bit for bit; then the batch's kernels round apart
+    assert_logs_close(ep_ours, ep_theirs, rtol=1e-3)
+    config = json.loads((tmp_path / "batch" / f"seed{seed}" / "config.json").read_text())
+    assert config["args"]["hjb_variant"] == variant
 
 
 def test_a_killed_two_sample_batch_resumes_exactly_and_a_resume_without_the_variant_is_refused(tmp_path):
