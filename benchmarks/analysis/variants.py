@@ -10,7 +10,7 @@ from .stats import detectable, poi
 
 MECHANISM = {"two-sample": ("variance_share", "share of the one-sample MSE_f that is variance"),
              "smooth-steps": ("kept_fraction", "fraction of steps kept"),
-             "simulator-drift": ("drift_gap", "median |f_sim - f_diff| / |f_sim|")}  # runs.MECHANISM_COLUMNS
+             "simulator-drift": ("drift_gap", "median norm(f_sim - f_diff) / norm(f_sim)")}  # runs.MECHANISM_COLUMNS
 
 
 def reading(vs_fd, vs_ppo):
@@ -39,9 +39,9 @@ def variants_section(variants, apart, missing):
                     out.append(f"| {task} | {metric} | {arm} > {name} | {p:.2f} [{lo:.2f}, {hi:.2f}] | "
                                f"{verdict(lo, hi, min(len(x), len(y)), planned=len(VARIANT_SEEDS))} | {mde:.2f} |")
     done = [a for a in VARIANT_ARMS if all(len(variants.get((t, a), [])) == len(VARIANT_SEEDS) for t in VARIANT_TASKS)]
-    out += ["", "Across the four tasks (final return), and rule 3's reading:", "",
-            "| arm | P(arm > FD) [95% CI] | verdict | P(arm > PPO) [95% CI] | verdict | reading |",
-            "|---|---|---|---|---|---|"]
+    out += ["", "Across the four tasks (final return), and rule 3's reading:", ""]
+    out += ["| arm | P(arm > FD) [95% CI] | verdict | P(arm > PPO) [95% CI] | verdict | reading |",
+            "|---|---|---|---|---|---|"] if done else ["(no arm has finished all four tasks yet)"]
     readings = {}
     for arm in done:
         cells, cis = [], []
