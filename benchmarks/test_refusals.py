@@ -25,6 +25,7 @@ sys.path[:0] = [HERE, ROOT]
 import batched  # noqa: E402
 import hjbppo  # noqa: E402
 
+pytestmark = pytest.mark.filterwarnings("ignore:.*Overriding environment LinearQuadratic-v0")  # two module paths
 AS_ROOT = pytest.mark.skipif(os.geteuid() != 0, reason="a read-only bind mount and mkdir under /proc need root")
 
 
