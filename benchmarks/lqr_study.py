@@ -74,13 +74,6 @@ def train_batch(variant, seeds, total_timesteps, results):
     return f"{variant}: {proc.stdout.strip().splitlines()[-1]}"
 
 
-def load_agent(run_dir):
-    data = hjbppo.load_file(run_dir, need="model")
-    agent = hjbppo.Agent(2, 1, data["args"]["norm_obs"])
-    agent.load_state_dict(data["agent"])
-    return agent
-
-
 def monte_carlo_value(agent, states, seed):
     """Discounted return of the stochastic policy a = mu(x) + sigma * eps, clipped as the env clips, from each state:
     mean and standard error over ROLLOUTS rollouts, all stepped at once on the ZOH dynamics."""
@@ -134,7 +127,7 @@ def analyse(results, seeds):
         per_seed = []
         for seed in seeds:
             run_dir = os.path.join(results, variant, f"seed{seed}")
-            agent = load_agent(run_dir)
+            agent = hjb_variants.load_agent(run_dir)[0]
             v = critic_value(agent, GRID)
             v_pi, se = monte_carlo_value(agent, GRID, seed)
             with open(os.path.join(run_dir, "eval.json")) as f:

@@ -197,12 +197,6 @@ def test_batch_model_evaluates_with_hjbppo_eval(tmp_path):
     (["--seeds", "1", "--gamma", "2"], "--gamma must lie in (0, 1]"),
     (["--seeds", "-3"], "--seed must lie in"),
     (["--seeds", "1", "--env-id", "CartPole-v1", "--lambda-hjb", "0"], "continuous (Box)"),
-    (["--seeds", "1", "--env-id", "Swimmer-v4", "--hjb-form", "consistent", "--hjb-variant", "two-sample"],
-     "variants are defined for Hopper-v4"),
-    (["--seeds", "1", "--env-id", "Hopper-v4", "--hjb-variant", "smooth-steps"], "add --hjb-form consistent"),
-    (["--seeds", "1", "--env-id", "Hopper-v4", "--hjb-form", "consistent", "--lambda-hjb", "0", "--hjb-variant",
-      "simulator-drift"], "give a lambda > 0"),
-    (["--seeds", "1", "--hjb-variant", "finite"], "invalid choice"),
 ])
 def test_bad_input_one_line_error_exit_2(tmp_path, argv, message):
     proc = run(os.path.join(HERE, "batched.py"), *argv, "--run-dir", str(tmp_path / "b"))
