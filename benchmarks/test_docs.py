@@ -1,7 +1,9 @@
 """Every number the hand-written documents quote from the study is the number of the file that generates it: each
 "x [lo, hi]" and each "k of n" count in README.md, docs/, results/README.md and benchmarks/README.md is found, to
-the digits quoted, in results/summary.md (benchmarks/plot.py) or results/lqr/table.md (benchmarks/lqr_study.py)."""
+the digits quoted, in results/summary.md (benchmarks/plot.py) or results/lqr/table.md (benchmarks/lqr_study.py);
+each "`file` (n lines)" is that file's length."""
 import os
+import pathlib
 import re
 
 import pytest
@@ -12,6 +14,7 @@ SOURCES = ["results/summary.md", "results/lqr/table.md"]
 NUM = r"-?\d+(?:\.\d+)?(?:e-?\d+)?"
 TRIPLE = re.compile(rf"({NUM}) \[({NUM}), ({NUM})\]")
 COUNT = re.compile(r"\b(\d+) of (\d+)\b")
+LINES = re.compile(r"`([\w./-]+)`\]?(?:\([\w./-]+\))? \((\d+) lines\)")  # `f` (n lines) or [`f`](f) (n lines)
 
 
 def text(path):
@@ -41,7 +44,8 @@ def sources():
 
 @pytest.mark.parametrize("doc", DOCS)
 def test_every_quoted_ci_is_its_sources(doc, sources):
-    missing = [f"{x} [{lo}, {hi}]" for x, lo, hi in TRIPLE.findall(text(doc)) if not found((x, lo, hi), sources["triples"])]
+    missing = [f"{x} [{lo}, {hi}]" for x, lo, hi in TRIPLE.findall(text(doc))
+               if not found((x, lo, hi), sources["triples"])]
     assert not missing, f"{doc} quotes CIs found in no generated file: {missing}"
 
 
@@ -49,3 +53,11 @@ def test_every_quoted_ci_is_its_sources(doc, sources):
 def test_every_quoted_count_is_its_sources(doc, sources):
     missing = [f"{k} of {n}" for k, n in COUNT.findall(text(doc)) if (k, n) not in sources["counts"]]
     assert not missing, f"{doc} quotes counts found in no generated file: {missing}"
+
+
+@pytest.mark.parametrize("doc", DOCS)
+def test_every_quoted_line_count_is_its_files(doc):
+    quoted = LINES.findall(text(doc))
+    with_length = [(path, n, len(pathlib.Path(ROOT, path).read_text().splitlines())) for path, n in quoted]
+    wrong = [f"{path}: {n} lines quoted, {length} in the file" for path, n, length in with_length if int(n) != length]
+    assert not wrong, f"{doc} quotes line counts that are not its files': {wrong}"
