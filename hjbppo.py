@@ -271,8 +271,8 @@ def update_running_moments(mean, var, count, batch):  # --norm-obs: merge a batc
 
 
 # ----------------------------------------------------------------------------- plumbing (no learning below)
-def fail(message, code=2, program=f"{PROGRAM}.py"):  # one line that says what to change; no traceback
-    print(f"{program}: error: {message}", file=sys.stderr)
+def fail(message, code=2):  # one line that says what to change, named as argparse names the program; no traceback
+    print(f"{os.path.basename(sys.argv[0])}: error: {message}", file=sys.stderr)
     raise SystemExit(code)
 
 def parse_args(argv=None):
@@ -552,23 +552,23 @@ def stop_on_signals(run, until="this update"):  # a first SIGINT/SIGTERM sets ru
         print(f"\n{signal.Signals(signum).name}: stopping after {until} (again to quit now)", file=sys.stderr)
     run["previous_handlers"] = signal.signal(signal.SIGINT, handler), signal.signal(signal.SIGTERM, handler)
 
-def make_run_dir(path, flag, program=f"{PROGRAM}.py"):
+def make_run_dir(path, flag):
     try:  # tried, not predicted: as root os.access says yes to /proc, where mkdir fails
         os.makedirs(path)
     except OSError as e:
-        fail(f"{flag} {path} cannot be created ({e.strerror}); pick another", program=program)
+        fail(f"{flag} {path} cannot be created ({e.strerror}); pick another")
     return path
 
-def lock_run_dir(path, name="run.lock", program=f"{PROGRAM}.py"):  # one trainer per run directory: a POSIX lock,
+def lock_run_dir(path, name="run.lock"):  # one trainer per run directory: a POSIX lock,
     try:  # the process's own, freed when it ends, however (no stale lock)
         lock = open(os.path.join(path, name), "a+")
     except OSError as e:  # a read-only directory: nothing can be trained in it
-        fail(f"{path} cannot be trained in ({e.strerror}); --resume a writable copy", program=program)
+        fail(f"{path} cannot be trained in ({e.strerror}); resume a writable copy of it")
     try:
         fcntl.lockf(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except (BlockingIOError, PermissionError):
         fail(f"{path} is being trained by {open(lock.name).read() or 'another process'}; let it finish or stop it "
-             "first", program=program)
+             "first")
     with contextlib.suppress(OSError):  # the holder, for that message; the lock works without it
         lock.truncate(0), lock.write(f"pid {os.getpid()} on host {os.uname().nodename}"), lock.flush()
     return lock

@@ -28,6 +28,11 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 TINY = ["--num-steps", "128", "--minibatch-size", "64", "--update-epochs", "2", "--eval-episodes", "1"]
 
 
+@pytest.fixture(autouse=True)
+def as_run_by_python(monkeypatch):  # sys.argv as `python hjbppo.py` sets it, for the in-process calls: errors name it
+    monkeypatch.setattr(sys, "argv", [os.path.join(HERE, "hjbppo.py")])
+
+
 def run_args(tmp_path, *extra):
     return hjbppo.parse_args([*TINY, "--run-dir", str(tmp_path), *extra])
 

@@ -45,10 +45,7 @@ FORMAT = "hjbppo-batched-3"
 # accumulates into them in place all the same, and says so once per layer
 warnings.filterwarnings("ignore", "grad and param do not obey the gradient layout contract")
 UNSUPPORTED = ("seed", "run_name", "resume", "eval", "capture_video")
-
-
-def fail(message, code=2):
-    hjbppo.fail(message, code, program="batched.py")
+fail = hjbppo.fail  # its one line names the program run, batched.py here, hjbppo.py's own checks included
 
 
 def parse_args(argv=None):
@@ -319,8 +316,8 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators, variant=None
             fail(f"{seed_dir(ours, a.seed)} exists but {path} does not; pick another --run-dir or remove it")
     ckpt = load_checkpoint(path, ours, seed_args) if resuming else None  # its checks; loaded again under the lock
     if not os.path.isdir(ours.run_dir):
-        hjbppo.make_run_dir(ours.run_dir, "--run-dir", program="batched.py")
-    batch_run["lock"] = hjbppo.lock_run_dir(ours.run_dir, os.path.basename(path)[:-3] + ".lock", "batched.py")
+        hjbppo.make_run_dir(ours.run_dir, "--run-dir")
+    batch_run["lock"] = hjbppo.lock_run_dir(ours.run_dir, os.path.basename(path)[:-3] + ".lock")
     if resuming:
         ckpt = load_checkpoint(path, ours, seed_args)
         agent.load_state_dict(ckpt["agent"])
@@ -341,8 +338,8 @@ def open_batch(ours, seed_args, envs, agent, optimizer, generators, variant=None
         if ckpt:
             run["recent_returns"].extend(ckpt["recent_returns"][k])
         else:
-            hjbppo.make_run_dir(run["dir"], "--run-dir", program="batched.py")
-        run["lock"] = hjbppo.lock_run_dir(run["dir"], program="batched.py")  # also against hjbppo.py and other batches
+            hjbppo.make_run_dir(run["dir"], "--run-dir")
+        run["lock"] = hjbppo.lock_run_dir(run["dir"])  # also against hjbppo.py and other batches
         batch_run["runs"].append(run)
     for run, a in zip(batch_run["runs"], seed_args):  # every seed's lock held: now the writes
         with write_errors_in_one_line(batch_run, ours):  # config.json and the logs' first writes

@@ -129,18 +129,17 @@ def main(argv=None):
         train(args, steps, checkpoint, resumed)
     except OSError as e:  # a full disk: one line; the last checkpoint is whole, the same command resumes
         hjbppo.fail(f"cannot write {e.filename or args.run_dir} ({e.strerror or e}); once that is fixed, the same "
-                    "command resumes", code=1, program="sb3_ppo.py")
+                    "command resumes", code=1)
 
 
 def train(args, steps, checkpoint, resumed):
     if resumed:
-        lock = hjbppo.lock_run_dir(args.run_dir, program="sb3_ppo.py")  # one trainer per run, as hjbppo.py's
+        lock = hjbppo.lock_run_dir(args.run_dir)  # one trainer per run, as hjbppo.py's
         with open(os.path.join(args.run_dir, "config.json")) as f:
             config = json.load(f)
         saved = config["args"]
         if any(saved[k] != getattr(args, k) for k in ("env_id", "seed", "total_timesteps")):
-            hjbppo.fail(f"{args.run_dir} holds a run of other arguments ({saved}); pick another --run-dir",
-                        program="sb3_ppo.py")
+            hjbppo.fail(f"{args.run_dir} holds a run of other arguments ({saved}); pick another --run-dir")
         env = make_vec_env(args.env_id, n_envs=1, seed=args.seed)
         model = LoggedPPO.load(checkpoint, env=env, device="cpu")
         model.set_random_seed(args.seed + model.num_timesteps)  # fresh episodes: SB3 saved no env state
@@ -150,8 +149,8 @@ def train(args, steps, checkpoint, resumed):
         hjbppo.save_file(os.path.join(args.run_dir, "config.json"), json.dumps(config, indent=2).encode())
         print(f"resuming {args.run_dir} at update {model.update_count}, step {model.num_timesteps}")
     else:
-        hjbppo.make_run_dir(args.run_dir, "--run-dir", program="sb3_ppo.py")
-        lock = hjbppo.lock_run_dir(args.run_dir, program="sb3_ppo.py")
+        hjbppo.make_run_dir(args.run_dir, "--run-dir")
+        lock = hjbppo.lock_run_dir(args.run_dir)
         versions = {name: importlib.metadata.version(name) for name in ("stable_baselines3", "torch", "gymnasium",
                                                                        "mujoco", "numpy")}
         versions["cpu"] = torch.backends.cpu.get_cpu_capability()  # as hjbppo.py records it

@@ -21,6 +21,7 @@ LQR = "benchmarks.lqr:LinearQuadratic-v0"
 SMALL = ["--env-id", LQR, "--lambda-hjb", "1", "--num-steps", "64", "--total-timesteps", "128", "--eval-episodes", "1",
          "--checkpoint-every", "1"]
 HJBPPO, BATCHED = os.path.join(ROOT, "hjbppo.py"), os.path.join(HERE, "batched.py")
+PROGRAM = {HJBPPO: "hjbppo.py", BATCHED: "batched.py"}  # the name each line starts with, whichever file's check it is
 sys.path[:0] = [HERE, ROOT]
 import batched  # noqa: E402
 import hjbppo  # noqa: E402
@@ -93,12 +94,12 @@ def locked(*lock_files):
         holder.wait()
 
 
-def row(name, argv, line, setup=None, during=None, program="hjbppo.py", marks=(), no_wandb=False):
+def row(name, argv, line, setup=None, during=None, marks=(), no_wandb=False):
     """argv: the command's, with {w} for the work directory (a copy of the finished runs); line: what the one line
-    on stderr must contain, after "<program>: error: "; setup(work) prepares the directory (before its listing);
-    during(work): a context the command runs in (a read-only mount, a lock held by another process); no_wandb: as on
-    a machine without wandb."""
-    return pytest.param(argv, line, setup, during, program, no_wandb, id=name, marks=marks)
+    on stderr must contain, after "<program>: error: " (PROGRAM[argv[0]]); setup(work) prepares the directory (before
+    its listing); during(work): a context the command runs in (a read-only mount, a lock held by another process);
+    no_wandb: as on a machine without wandb."""
+    return pytest.param(argv, line, setup, during, no_wandb, id=name, marks=marks)
 
 
 def main(argv):
@@ -165,60 +166,59 @@ ROWS = [
         "{w}/runs/done is being trained by another process; let it finish or stop it first",
         setup=lambda w: (w / "runs/done/run.lock").write_text(""), during=lambda w: locked(w / "runs/done/run.lock")),
     row("resume a read-only run", [HJBPPO, "--resume", RUN, "--total-timesteps", "256"],
-        "{w}/runs/done cannot be trained in (Read-only file system); --resume a writable copy", setup=killed,
+        "{w}/runs/done cannot be trained in (Read-only file system); resume a writable copy of it", setup=killed,
         during=lambda w: read_only(w / "runs/done"), marks=AS_ROOT),
     row("eval a corrupt model", [HJBPPO, "--eval", RUN], "cannot read {w}/runs/done/model.pt (",
         setup=lambda w: (w / "runs/done/model.pt").write_bytes(b"not a torch file")),
     # benchmarks/batched.py
-    row("batch: no seeds", [BATCHED, "--run-dir", BATCH], "give --seeds K1 K2 ... and --run-dir DIR",
-        program="batched.py"),
-    row("batch: a repeated seed", [BATCHED, "--seeds", "1", "1", "--run-dir", BATCH], "repeats a seed",
-        program="batched.py"),
+    row("batch: no seeds", [BATCHED, "--run-dir", BATCH], "give --seeds K1 K2 ... and --run-dir DIR"),
+    row("batch: a repeated seed", [BATCHED, "--seeds", "1", "1", "--run-dir", BATCH], "repeats a seed"),
     row("batch: hjbppo.py's flag", [BATCHED, "--seeds", "1", "--seed", "2", "--run-dir", BATCH],
-        "--seed is hjbppo.py's alone", program="batched.py"),
-    row("batch: --track", [BATCHED, "--seeds", "1", "--track", "--run-dir", BATCH], "--track mirrors one run",
-        program="batched.py"),
+        "--seed is hjbppo.py's alone"),
+    row("batch: --track", [BATCHED, "--seeds", "1", "--track", "--run-dir", BATCH], "--track mirrors one run"),
     row("batch: an unknown variant", [BATCHED, "--seeds", "1", "--hjb-variant", "x", "--run-dir", BATCH],
-        "argument --hjb-variant: invalid choice", program="batched.py"),
+        "argument --hjb-variant: invalid choice"),
     row("batch: a variant's env", [BATCHED, "--seeds", "1", "--env-id", "Swimmer-v4", "--hjb-form", "consistent",
                                    "--hjb-variant", "two-sample", "--run-dir", "{w}/new"],
-        "the HJB term's variants are defined for Hopper-v4", program="batched.py"),
+        "the HJB term's variants are defined for Hopper-v4"),
     row("batch: a variant of the paper's form", [BATCHED, "--seeds", "1", "--env-id", "Hopper-v4", "--hjb-variant",
                                                  "smooth-steps", "--run-dir", "{w}/new"],
-        "add --hjb-form consistent", program="batched.py"),
+        "add --hjb-form consistent"),
     row("batch: a variant at lambda 0", [BATCHED, "--seeds", "1", "--env-id", "Hopper-v4", "--hjb-form", "consistent",
                                          "--lambda-hjb", "0", "--hjb-variant", "simulator-drift", "--run-dir",
-                                         "{w}/new"], "give a lambda > 0", program="batched.py"),
+                                         "{w}/new"], "give a lambda > 0"),
     row("batch: mistyped module", [BATCHED, "--seeds", "1", "--env-id", "benchmark.lqr:LinearQuadratic-v0",
                                    "--lambda-hjb", "1", "--run-dir", "{w}/new"],
         "unknown environment 'benchmark.lqr:LinearQuadratic-v0' (No module named"),
+    row("batch: discrete actions", [BATCHED, "--seeds", "1", "--env-id", "CartPole-v1", "--lambda-hjb", "0",
+                                    "--run-dir", "{w}/new"], "CartPole-v1 has a Discrete action space"),
     row("batch: a seed of a finished batch", [BATCHED, "--seeds", "3", "1", "--run-dir", BATCH, *SMALL],
-        "{w}/batch/seed1 exists but {w}/batch/checkpoint_seeds3-1.pt does not", program="batched.py"),
+        "{w}/batch/seed1 exists but {w}/batch/checkpoint_seeds3-1.pt does not"),
     row("batch: a seed of a live batch", [BATCHED, "--seeds", "1", "3", "--run-dir", BATCH, *SMALL],
-        "{w}/batch/seed1 exists but {w}/batch/checkpoint_seeds1-3.pt does not", program="batched.py",
+        "{w}/batch/seed1 exists but {w}/batch/checkpoint_seeds1-3.pt does not",
         during=lambda w: locked(w / "batch/checkpoint_seeds1-2.lock", w / "batch/seed1/run.lock",
                                 w / "batch/seed2/run.lock")),
     row("batch: a finished batch with a contradicting flag", [BATCHED, "--seeds", "1", "2", "--run-dir", BATCH,
                                                               *SMALL, "--gamma", "0.9"],
-        "--gamma 0.9 contradicts {w}/batch/seed1/config.json's 0.99", program="batched.py"),
+        "--gamma 0.9 contradicts {w}/batch/seed1/config.json's 0.99"),
     row("batch: resume a corrupt checkpoint", [BATCHED, "--seeds", "1", "2", "--run-dir", BATCH, *SMALL],
-        "cannot read {w}/batch/checkpoint_seeds1-2.pt (", program="batched.py",
+        "cannot read {w}/batch/checkpoint_seeds1-2.pt (",
         setup=lambda w: (unfinished(w), (w / "batch/checkpoint_seeds1-2.pt").write_bytes(b"\0" * 64))),
     row("batch: resume with other seeds' checkpoint", [BATCHED, "--seeds", "1", "2", "--run-dir", BATCH, *SMALL,
                                                         "--total-timesteps", "256"],
-        "is not a checkpoint of this batched.py", program="batched.py",
+        "is not a checkpoint of this batched.py",
         setup=lambda w: (unfinished(w), shutil.copy(w / "runs/done/checkpoint.pt",
                                                     w / "batch/checkpoint_seeds1-2.pt"))),
     row("batch: resume a read-only batch", [BATCHED, "--seeds", "1", "2", "--run-dir", BATCH, *SMALL,
                                             "--total-timesteps", "256"],
-        "{w}/batch cannot be trained in (Read-only file system); --resume a writable copy", program="batched.py",
+        "{w}/batch cannot be trained in (Read-only file system); resume a writable copy of it",
         setup=unfinished, during=lambda w: read_only(w / "batch"), marks=AS_ROOT),
 ]
 
 
-@pytest.mark.parametrize("argv,line,setup,during,program,no_wandb", ROWS)
+@pytest.mark.parametrize("argv,line,setup,during,no_wandb", ROWS)
 def test_a_bad_input_is_one_line_exit_2_and_the_directory_is_as_it_was(finished, tmp_path, monkeypatch, capsys, argv,
-                                                                      line, setup, during, program, no_wandb):
+                                                                      line, setup, during, no_wandb):
     work = tmp_path / "w"
     shutil.copytree(finished, work)
     if setup:
@@ -227,14 +227,15 @@ def test_a_bad_input_is_one_line_exit_2_and_the_directory_is_as_it_was(finished,
         find_spec = importlib.util.find_spec
         monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n == "wandb" else find_spec(n, *a))
     monkeypatch.chdir(ROOT)  # where the LQR's module id imports
+    monkeypatch.setattr(sys, "argv", [a.replace("{w}", str(work)) for a in argv])  # as `python <program> ...` sets it
     capsys.readouterr()
     with during(work) if during else contextlib.nullcontext():
         before = tree(work)
         with pytest.raises(SystemExit) as exit_status:
-            main([a.replace("{w}", str(work)) for a in argv])
+            main(sys.argv)
         after = tree(work)
     err = capsys.readouterr().err
     assert exit_status.value.code == 2, err
-    assert err.count("\n") == 1 and err.startswith(f"{program}: error: "), err
+    assert err.count("\n") == 1 and err.startswith(f"{PROGRAM[argv[0]]}: error: "), err
     assert line.replace("{w}", str(work)) in err, err
     assert after == before, sorted(set(after.items()) ^ set(before.items()))
