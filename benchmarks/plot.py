@@ -45,7 +45,8 @@ def load_tables(results):
     def stepped(table, variants):
         return {v: [runs.step_scores(r) for r in table.get(("Reacher-v4", v), [])] for v in variants}
 
-    return {"logs": (study, apart, fresh), "study": (scored(study), missing), "sweep": (scored(sweep), sweep_missing),
+    return {"logs": (study, apart, fresh, hjb), "study": (scored(study), missing),
+            "sweep": (scored(sweep), sweep_missing),
             "apart": (scored(apart), apart_missing), "fresh": (scored(fresh), fresh_missing),
             "pilot": (stepped(pilot, PILOT_VARIANTS), pilot_missing),
             "step": (stepped(step, STEP_VARIANTS), step_missing), "dip": scored(dip),
@@ -97,13 +98,13 @@ def main(argv=None):
     if not args.no_figures:
         figures.forest_figure(text).savefig(os.path.join(fig_dir, "forest.png"), dpi=110)
     (study, missing), (sweep, sweep_missing) = t["study"], t["sweep"]
-    (apart, apart_missing), (fresh, fresh_missing) = t["apart"], t["fresh"]
+    (apart, apart_missing), (fresh, fresh_missing), (hjb, hjb_missing) = t["apart"], t["fresh"], t["variants"]
     done = [sum(len(v) for k, v in study.items() if (k[1] == "sb3-ppo") == anchor) for anchor in (False, True)]
     left = [sum((m[1] == "sb3-ppo") == anchor for m in missing) for anchor in (False, True)]
     print(f"figures in {fig_dir}; finished (unfinished) runs: study {done[0]} ({left[0]}), SB3 anchor {done[1]} "
           f"({left[1]}), lambda {sum(map(len, sweep.values()))} ({len(sweep_missing)}), clip-apart "
           f"{sum(map(len, apart.values()))} ({len(apart_missing)}), sb3-fresh {sum(map(len, fresh.values()))} "
-          f"({len(fresh_missing)})")
+          f"({len(fresh_missing)}), hjb-variants {sum(map(len, hjb.values()))} ({len(hjb_missing)})")
 
 
 if __name__ == "__main__":

@@ -283,15 +283,16 @@ def test_plot_draws_a_partial_sweep_and_lists_what_is_missing(local_results, tmp
     unfinished = results / "Reacher-v4" / "hjbppo" / "seed2"
     shutil.copytree(results / "Reacher-v4" / "hjbppo" / "seed1", unfinished)
     (unfinished / "eval.json").unlink()
-    for arm, task, variant, seed in (("clip-apart", "Reacher-v4", "ppo", 1),
-                                     ("sb3-fresh", "HalfCheetah-v4", "ppo", 21)):
+    for arm, task, variant, seed in (("clip-apart", "Reacher-v4", "ppo", 1), ("sb3-fresh", "HalfCheetah-v4", "ppo", 21),
+                                     ("hjb-variants", "Reacher-v4", "two-sample", 1)):
         shutil.copytree(results / "Reacher-v4" / "ppo" / "seed1", results / arm / task / variant / f"seed{seed}")
     proc = subprocess.run([sys.executable, os.path.join(HERE, "plot.py"), "--results", str(results)],
                           capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stderr
     figures = sorted(os.listdir(results / "figures"))
-    assert figures == ["bellman_loss.png", "forest.png", "hjb_loss_consistent.png", "hjb_loss_paper.png", "rewards_Reacher-v4.png",
-                       "rewards_clip_apart.png", "rewards_grid.png", "rewards_sb3_fresh.png"]
+    assert figures == ["bellman_loss.png", "forest.png", "hjb_loss_consistent.png", "hjb_loss_paper.png",
+                       "rewards_Reacher-v4.png", "rewards_clip_apart.png", "rewards_grid.png",
+                       "rewards_hjb_variants.png", "rewards_sb3_fresh.png"]
     assert all((results / "figures" / f).stat().st_size > 10_000 for f in figures)
     summary = (results / "summary.md").read_text()
     missing = next(line for line in summary.splitlines() if line.startswith("Unfinished or missing runs"))
@@ -319,6 +320,13 @@ def test_reward_figure_draws_the_seed_means_of_the_csvs(local_results):
     assert apart.get_label() == "PPO (lambda 0), clip apart (n=1)"
     np.testing.assert_allclose(joint.get_ydata(), [float(r["episodic_return"]) for r in rows], rtol=1e-6)
     np.testing.assert_allclose(apart.get_ydata(), [float(r["episodic_return"]) + 8 for r in rows], rtol=1e-6)
+    fig = figures.variants_figure({("Reacher-v4", "ppo"): [run], ("Reacher-v4", "hjbppo-consistent"): [other]},
+                                  {("Reacher-v4", "two-sample"): [other_apart]}, "return")
+    ppo, fd, two_sample = fig.axes[0].lines[:3]  # then the inset's three
+    assert [ppo.get_label(), fd.get_label(), two_sample.get_label()] == [
+        "PPO (lambda 0), clip apart (n=1)", "HJBPPO, consistent form, clip apart (n=1)", "two-sample (n=1)"]
+    np.testing.assert_allclose(fd.get_ydata(), [float(r["episodic_return"]) + 3 for r in rows], rtol=1e-6)
+    np.testing.assert_allclose(two_sample.get_ydata(), [float(r["episodic_return"]) + 8 for r in rows], rtol=1e-6)
 
 
 def test_lambda_runs_go_to_their_own_cells_and_into_the_summary(tmp_path):

@@ -13,7 +13,7 @@ from replicate import TASKS, VARIANTS  # noqa: E402
 
 from hjbppo import PAPER_LAMBDA_HJB  # noqa: E402
 
-from .rules import CLAIMS, LAMBDA_SEEDS  # noqa: E402
+from .rules import CLAIMS, LAMBDA_SEEDS, VARIANT_ARMS, VARIANT_TASKS  # noqa: E402
 from .report import lambda_points  # noqa: E402
 from .runs import seed_scores  # noqa: E402
 from .stats import bootstrap, mean  # noqa: E402
@@ -25,6 +25,9 @@ STYLE = {"ppo": dict(color="tab:red", ls="--", label="PPO (lambda 0)"),
 STYLE.update({f"{v}-{clip}": {**STYLE[v], "ls": STYLE[v]["ls"] if clip == "joint" else ":",
                               "label": f"{STYLE[v]['label']}, clip {clip}"} for v in VARIANTS[:3]
               for clip in ("joint", "apart")})  # the clip-apart figure's two arms
+STYLE.update({"simulator-drift": dict(color="tab:purple", ls="-", label="simulator-drift"),
+              "two-sample": dict(color="tab:orange", ls="-", label="two-sample"),
+              "smooth-steps": dict(color="tab:brown", ls="-", label="smooth-steps")})  # the HJB term's variants
 ZOOM_STEPS = 500_000  # the reward grid's insets: the last 500k steps, where the late differences are
 METRIC_NAMES = {"final": "final return", "auc": "area under curve"}
 
@@ -44,10 +47,10 @@ def band(group, key):
     return BANDS[cache]
 
 
-def curves(runs, key, tasks, ylabel, log=False, variants=VARIANTS, zoom=False):
-    """Per task, the mean over seeds of `key` against env steps, with a 95% bootstrap band over seeds; zoom: an
-    inset with the means over the last 500k steps on their own y-range. Returns the figure."""
-    cols = min(3, len(tasks))
+def curves(runs, key, tasks, ylabel, log=False, variants=VARIANTS, zoom=False, cols=3):
+    """Per task, the mean over seeds of `key` against env steps, with a 95% bootstrap band over seeds, in rows of
+    `cols` panels; zoom: an inset with the means over the last 500k steps on their own y-range. Returns the figure."""
+    cols = min(cols, len(tasks))
     rows = (len(tasks) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.6 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
@@ -80,6 +83,16 @@ def clip_apart_figure(joint, apart, tasks, ylabel):
             if v in VARIANTS[:3]}
     return curves(arms, "episodic_return", tasks, ylabel, variants=[f"{v}-{clip}" for v in VARIANTS[:3]
                                                                      for clip in ("joint", "apart")])
+
+
+def variants_figure(apart, hjb, ylabel):
+    """Per task of the arm, each HJB-term variant's reward curve beside its comparators, the clip-apart arm's
+    consistent form (the finite difference) and PPO."""
+    arms = {**{(t, f"{v}-apart"): apart[t, v] for t in VARIANT_TASKS for v in ("ppo", "hjbppo-consistent")
+               if (t, v) in apart}, **hjb}
+    tasks = [t for t in VARIANT_TASKS if any((t, a) in hjb for a in VARIANT_ARMS)]
+    return curves(arms, "episodic_return", tasks, ylabel,
+                  variants=["ppo-apart", "hjbppo-consistent-apart", *VARIANT_ARMS], zoom=True, cols=2)
 
 
 FOREST = {("hjbppo", "joint"): "eq. (6), clip joint", ("hjbppo-consistent", "joint"): "consistent, clip joint",
@@ -153,10 +166,11 @@ def lambda_figure(tasks, study, sweep):
     return fig
 
 
-def draw_figures(figures, part, runs, apart, fresh, study, sweep):
+def draw_figures(figures, part, runs, apart, fresh, hjb, study, sweep):
     """Every figure but the forest plot (drawn from the summary's text), in two parts that share no band (so that
     two processes draw them): "returns", the reward curves of the study and the arms, from the runs' logs (runs,
-    apart, fresh); "losses", the logged losses and lambda (from the scored study and lambda runs: study, sweep)."""
+    apart, fresh, hjb: the HJB term's variants); "losses", the logged losses and lambda (from the scored study and
+    lambda runs: study, sweep)."""
     os.makedirs(figures, exist_ok=True)
     tasks = [t for t in TASKS if any((t, v) in runs for v in VARIANTS)]
     reward = "return (50-episode mean)"
@@ -170,6 +184,8 @@ def draw_figures(figures, part, runs, apart, fresh, study, sweep):
         if fresh:
             drawn["rewards_sb3_fresh.png"] = curves(fresh, "episodic_return", sorted({t for t, _ in fresh}), reward,
                                                     variants=("ppo", "sb3-ppo"))
+        if hjb:
+            drawn["rewards_hjb_variants.png"] = variants_figure(apart, hjb, reward)
     else:
         drawn.update({f"hjb_loss_{form}.png": curves(runs, f"mse_f_{form}", tasks, f"MSE_f ({form} form)", log=True,
                                                      variants=VARIANTS[:3]) for form in ("paper", "consistent")})
